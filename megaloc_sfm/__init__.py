@@ -1,0 +1,25 @@
+"""MegaLoc retrieval for 3D vision pipelines.
+
+``from megaloc_sfm import MegaLoc`` gives the model; the stages (``extract``,
+``pairs``, ``colmap``, ``train``, ``evaluate``) each have a ``main`` function.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__version__ = "0.1.0"
+__all__ = ["MegaLoc", "__version__", "load_megaloc"]
+
+
+def __getattr__(name: str) -> Any:
+    # Lazy so that `import megaloc_sfm` stays cheap and side-effect free.
+    if name == "MegaLoc":
+        from .models.megaloc import MegaLoc
+
+        return MegaLoc
+    if name == "load_megaloc":
+        from .weights import load_megaloc
+
+        return load_megaloc
+    raise AttributeError(f"module 'megaloc_sfm' has no attribute {name!r}")

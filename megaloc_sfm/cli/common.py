@@ -1,0 +1,56 @@
+"""What every entry point shares: logging set-up, the --weights option, error handling."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable, Sequence
+
+from ..errors import UserError
+
+logger = logging.getLogger("megaloc_sfm")
+
+
+def add_common_args(parser: argparse.ArgumentParser, weights: bool = True) -> None:
+    """Add ``--weights`` (when the command runs the model) and ``-v/--verbose``."""
+    if weights:
+        parser.add_argument(
+            "--weights",
+            default=None,
+            help="MegaLoc checkpoint (.safetensors, .pt/.pth/.ckpt). Default: $MEGALOC_WEIGHTS, "
+            "then the Hugging Face hub (gberton/MegaLoc, model.safetensors).",
+        )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def setup_logging(verbose: bool = False) -> None:
+    """The only place that configures log handlers (library code never does)."""
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="[%(asctime)s %(name)s %(levelname)s] %(message)s",
+        datefmt="%H:%M:%S",
+    )
+
+
+def run(
+    parser: argparse.ArgumentParser,
+    body: Callable[[argparse.Namespace], int | None],
+    argv: Sequence[str] | None = None,
+) -> int:
+    """Parse ``argv``, set up logging and call ``body(args)``.
+
+    A :class:`UserError` is printed as one line on stderr and becomes the exit
+    status (``exit_code``, 2 for weights problems); Ctrl-C exits 130.
+    """
+    args = parser.parse_args(argv)
+    setup_logging(getattr(args, "verbose", False))
+    try:
+        code = body(args)
+    except UserError as err:
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print(f"{parser.prog}: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+    return int(code or 0)

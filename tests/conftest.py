@@ -1,0 +1,34 @@
+"""Shared fixtures: the bundled data and the fill-rule checkpoint."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "data"
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    """The photos and reference files shipped with the repo (see each SOURCE.txt)."""
+    return DATA
+
+
+@pytest.fixture(scope="session")
+def fill_rule_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A full-size MegaLoc checkpoint (.safetensors, ~915 MB) filled by the reference fill rule."""
+    from megaloc_sfm.testing import write_fill_rule_checkpoint
+
+    path = tmp_path_factory.mktemp("weights") / "megaloc_fill_rule.safetensors"
+    return write_fill_rule_checkpoint(path)
+
+
+@pytest.fixture(scope="session")
+def fill_rule_model(fill_rule_weights: Path):
+    """The MegaLoc model loaded from the fill-rule checkpoint, in eval mode on the CPU."""
+    from megaloc_sfm.weights import load_megaloc
+
+    model, _ = load_megaloc(fill_rule_weights, device="cpu")
+    return model
