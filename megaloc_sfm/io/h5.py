@@ -80,8 +80,9 @@ def read_descriptors(
         missing = [n for n in wanted if n not in where]
         if missing:
             shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
+            where_txt = ", ".join(map(str, files))
             raise DescriptorFileError(
-                f"{len(missing)} image(s) have no descriptor in {', '.join(map(str, files))}: {shown}"
+                f"{len(missing)} image(s) have no descriptor in {where_txt}: {shown}"
             )
     if not wanted:
         return [], np.zeros((0, 0), np.float32)
@@ -98,3 +99,67 @@ def read_descriptors(
                 out[i] = vec
     assert out is not None
     return wanted, out
+
+
+# --- writers -------------------------------------------------------------------------------------
+
+
+def write_attrs(fd: h5py.File, attrs: dict) -> None:
+    """Set file-level attributes (str, int, float or bool values; None is stored as "")."""
+    for k, v in attrs.items():
+        fd.attrs[k] = "" if v is None else v
+
+
+def write_entries(
+    fd: h5py.File,
+    names: Sequence[str],
+    descriptors: np.ndarray,
+    image_sizes: np.ndarray | None = None,
+    key: str = DESCRIPTOR_KEY,
+) -> int:
+    """Write one group per name, as hloc's ``extract_features`` does.
+
+    Args:
+        fd: a file open for writing.
+        names: image names; a ``/`` makes nested groups.
+        descriptors: ``[N, D]`` float32 or float16, written as given.
+        image_sizes: ``[N, 2]`` ``(w, h)`` of the original images, or None.
+    Returns:
+        The number of names written; names already holding ``key`` are left as they are.
+    """
+    written = 0
+    for i, name in enumerate(names):
+        if name in fd and key in fd[name]:
+            continue
+        grp = fd.require_group(name)
+        grp.create_dataset(key, data=descriptors[i])
+        if image_sizes is not None:
+            if "image_size" in grp:
+                del grp["image_size"]
+            grp.create_dataset("image_size", data=np.asarray(image_sizes[i], dtype=np.int64))
+        written += 1
+    return written
+
+
+def read_entries(
+    path: str | Path, key: str = DESCRIPTOR_KEY
+) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Every entry of one file in its stored dtype.
+
+    Returns:
+        ``(names, descriptors [N, D] as stored, image_sizes [N, 2] int64; -1 where absent)``.
+    """
+    names = list_names(path, key)
+    sizes = np.full((len(names), 2), -1, np.int64)
+    desc: np.ndarray | None = None
+    with _open(Path(path)) as fd:
+        for i, n in enumerate(names):
+            vec = fd[n][key][()]
+            if desc is None:
+                desc = np.empty((len(names), vec.shape[-1]), vec.dtype)
+            desc[i] = vec
+            if "image_size" in fd[n]:
+                sizes[i] = fd[n]["image_size"][()]
+    if desc is None:
+        desc = np.zeros((0, 0), np.float32)
+    return names, desc, sizes

@@ -1,0 +1,9 @@
+"""Models: the registry maps a model name to its class (the CLI choices read it)."""
+
+from __future__ import annotations
+
+from .megaloc import MegaLoc
+
+MODELS: dict[str, type] = {"megaloc": MegaLoc}
+
+__all__ = ["MODELS", "MegaLoc"]

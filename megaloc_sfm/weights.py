@@ -1,0 +1,210 @@
+"""Where MegaLoc's weights come from, and loading them safely.
+
+Resolution order: an explicit path (``--weights``), the ``MEGALOC_WEIGHTS``
+environment variable, then the Hugging Face hub (``gberton/MegaLoc``,
+``model.safetensors``) through huggingface_hub's cache, which honours
+``HF_HUB_OFFLINE``. ``.safetensors`` files load without pickle; ``.pt``,
+``.pth`` and ``.ckpt`` only through ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from .errors import WeightsError
+from .models.megaloc import MegaLoc
+
+logger = logging.getLogger(__name__)
+
+HUB_REPO = "gberton/MegaLoc"
+HUB_FILE = "model.safetensors"
+ENV_VAR = "MEGALOC_WEIGHTS"
+PICKLE_SUFFIXES = (".pt", ".pth", ".ckpt")
+HOW_TO = (
+    f"pass --weights PATH (a .safetensors or .pt/.pth/.ckpt file), set {ENV_VAR}=PATH, or "
+    f"download {HUB_FILE} from https://huggingface.co/{HUB_REPO} on a machine with internet "
+    "(it is then read from the Hugging Face cache)"
+)
+
+
+@dataclass(frozen=True)
+class WeightsInfo:
+    """Where a checkpoint was found.
+
+    Attributes:
+        path: the local file.
+        source: "argument", "env" or "hub".
+        description: human-readable origin, e.g. a path or ``hf://gberton/MegaLoc@<rev>``.
+        sha256: the file's SHA-256 for local files (argument or env), else None.
+        revision: the hub commit for hub files, else None.
+    """
+
+    path: Path
+    source: str
+    description: str
+    sha256: str | None = None
+    revision: str | None = None
+
+    def as_attrs(self) -> dict[str, str]:
+        """Flat string attributes for output files (HDF5 attrs, JSON)."""
+        return {
+            "weights": self.description,
+            "weights_source": self.source,
+            "weights_sha256": self.sha256 or "",
+            "weights_revision": self.revision or "",
+        }
+
+
+def sha256_file(path: Path, chunk: int = 1 << 24) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fd:
+        while block := fd.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _local(path: str | Path, source: str) -> WeightsInfo:
+    p = Path(path).expanduser()
+    where = "--weights" if source == "argument" else ENV_VAR
+    if not p.is_file():
+        raise WeightsError(f"weights file not found: {p} (from {where}); {HOW_TO}")
+    p = p.resolve()
+    return WeightsInfo(p, source, str(p), sha256=sha256_file(p))
+
+
+def _from_hub() -> WeightsInfo:
+    try:
+        from huggingface_hub import hf_hub_download
+    except ImportError as err:  # pragma: no cover - a declared dependency
+        raise WeightsError(f"huggingface_hub is not installed; {HOW_TO}") from err
+    from huggingface_hub import try_to_load_from_cache
+
+    offline = os.environ.get("HF_HUB_OFFLINE", "").lower() in {"1", "true", "yes", "on"}
+    cached = try_to_load_from_cache(HUB_REPO, HUB_FILE)
+    try:
+        if isinstance(cached, str):  # already downloaded: no network round trip
+            path = Path(cached)
+        else:
+            logger.info("downloading %s/%s from the Hugging Face hub", HUB_REPO, HUB_FILE)
+            path = Path(hf_hub_download(HUB_REPO, HUB_FILE, local_files_only=offline))
+    except Exception as err:  # the hub raises many types: offline, DNS, HTTP, missing cache
+        mode = "the local Hugging Face cache (HF_HUB_OFFLINE is set)" if offline else "the hub"
+        raise WeightsError(
+            f"no MegaLoc weights found: no --weights, no {ENV_VAR}, and {HUB_REPO}/{HUB_FILE} "
+            f"could not be had from {mode} ({type(err).__name__}); {HOW_TO}"
+        ) from err
+    revision = path.parent.name if path.parent.parent.name == "snapshots" else None
+    desc = f"hf://{HUB_REPO}/{HUB_FILE}" + (f"@{revision}" if revision else "")
+    return WeightsInfo(path, "hub", desc, revision=revision)
+
+
+def resolve_weights(weights: str | Path | None = None) -> WeightsInfo:
+    """Find the checkpoint: explicit path, then ``$MEGALOC_WEIGHTS``, then the hub cache."""
+    if weights:
+        return _local(weights, "argument")
+    env = os.environ.get(ENV_VAR)
+    if env:
+        return _local(env, "env")
+    return _from_hub()
+
+
+def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+    """Read a checkpoint file into a plain ``name -> tensor`` dict (no model checks)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        try:
+            sd = load_file(str(path))
+        except Exception as err:
+            raise WeightsError(
+                f"cannot read {path} as safetensors ({err}); the file may be truncated or "
+                "corrupt: download it again"
+            ) from err
+    elif suffix in PICKLE_SUFFIXES:
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:
+            raise WeightsError(
+                f"cannot read {path} with torch.load(weights_only=True) ({err}); the file may be "
+                "truncated, corrupt, or hold objects other than tensors"
+            ) from err
+        sd = _unwrap(obj, path)
+    else:
+        raise WeightsError(
+            f"unknown weights format '{suffix}' for {path}: use .safetensors, .pt, .pth or .ckpt"
+        )
+    return {k.removeprefix("module."): v for k, v in sd.items()}
+
+
+def _unwrap(obj: object, path: Path) -> dict[str, torch.Tensor]:
+    if isinstance(obj, dict):
+        for key in ("state_dict", "model"):
+            if isinstance(obj.get(key), dict):
+                obj = obj[key]
+                break
+    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise WeightsError(
+            f"{path} does not hold a state dict (a dict of tensors, possibly under "
+            "'state_dict' or 'model')"
+        )
+    return obj
+
+
+def check_state_dict(
+    sd: dict[str, torch.Tensor], expected: dict[str, torch.Size], path: Path
+) -> None:
+    """Raise WeightsError listing missing, unexpected and mis-shaped tensors."""
+    missing = [k for k in expected if k not in sd]
+    unexpected = [k for k in sd if k not in expected]
+    shapes = [
+        f"{k} {tuple(sd[k].shape)} (expected {tuple(v)})"
+        for k, v in expected.items()
+        if k in sd and tuple(sd[k].shape) != tuple(v)
+    ]
+    problems = []
+    for label, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", shapes)):
+        if items:
+            more = f", ... ({len(items) - 5} more)" if len(items) > 5 else ""
+            problems.append(f"{len(items)} {label}: {', '.join(items[:5])}{more}")
+    if problems:
+        raise WeightsError(f"{path} is not a MegaLoc checkpoint: " + "; ".join(problems))
+
+
+def load_megaloc(
+    weights: str | Path | None = None, device: str | torch.device = "cpu", fused: bool = True
+) -> tuple[MegaLoc, WeightsInfo]:
+    """Build MegaLoc, load its weights strictly, move it to ``device``, eval mode.
+
+    Returns:
+        ``(model, info)``; ``info`` says where the weights came from.
+    Raises:
+        WeightsError: no weights found, unreadable file, or tensors that do not match.
+    """
+    info = resolve_weights(weights)
+    sd = load_state_dict(info.path)
+    with torch.device("meta"):
+        model = MegaLoc(fused=fused)
+    expected = {k: v.shape for k, v in model.state_dict().items()}
+    check_state_dict(sd, expected, info.path)
+    model.load_state_dict({k: v.float() for k, v in sd.items()}, strict=True, assign=True)
+    logger.info("loaded MegaLoc weights from %s", info.description)
+    return model.to(device).eval(), info
+
+
+def save_weights(state_dict: dict[str, torch.Tensor], path: str | Path) -> Path:
+    """Write a state dict as ``.safetensors`` atomically (a kill leaves the old file intact)."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.detach().contiguous().cpu() for k, v in state_dict.items()}, str(tmp))
+    os.replace(tmp, path)
+    return path

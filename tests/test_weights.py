@@ -1,0 +1,99 @@
+"""Resolving and loading checkpoints: formats, wrappers and clear errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from megaloc_sfm.errors import WeightsError
+from megaloc_sfm.testing import fill_tensor
+from megaloc_sfm.weights import ENV_VAR, load_megaloc, load_state_dict, resolve_weights
+
+
+def test_safetensors_loads_strictly(fill_rule_weights, fill_rule_model):
+    info = resolve_weights(fill_rule_weights)
+    assert info.source == "argument" and info.path == fill_rule_weights.resolve()
+    assert len(info.sha256) == 64
+    name = "backbone.blocks.3.attn.qkv.weight"
+    got = fill_rule_model.state_dict()[name]
+    assert torch.equal(got, fill_tensor(name, got.shape))
+
+
+def test_wrapped_pth_with_module_prefix(tmp_path, fill_rule_weights, fill_rule_model):
+    sd = load_state_dict(fill_rule_weights)
+    path = tmp_path / "wrapped.pth"
+    torch.save({"state_dict": {f"module.{k}": v for k, v in sd.items()}, "epoch": 3}, path)
+    model, info = load_megaloc(path)
+    assert info.path == path.resolve()
+    ref = fill_rule_model.state_dict()
+    assert all(torch.equal(v, ref[k]) for k, v in model.state_dict().items())
+    under_model = tmp_path / "under_model.ckpt"
+    torch.save({"model": {"aggregator.linear.bias": sd["aggregator.linear.bias"]}}, under_model)
+    assert list(load_state_dict(under_model)) == ["aggregator.linear.bias"]
+
+
+def test_env_variable_is_used(monkeypatch, fill_rule_weights):
+    monkeypatch.setenv(ENV_VAR, str(fill_rule_weights))
+    assert resolve_weights().source == "env"
+    monkeypatch.setenv(ENV_VAR, "/nonexistent/megaloc.safetensors")
+    with pytest.raises(WeightsError, match=f"/nonexistent/megaloc.safetensors.*{ENV_VAR}"):
+        resolve_weights()
+
+
+def test_explicit_path_beats_env(monkeypatch, fill_rule_weights):
+    monkeypatch.setenv(ENV_VAR, "/nonexistent/x.safetensors")
+    assert resolve_weights(fill_rule_weights).source == "argument"
+
+
+def test_truncated_file(tmp_path, fill_rule_weights):
+    bad = tmp_path / "truncated.safetensors"
+    with open(fill_rule_weights, "rb") as src:
+        bad.write_bytes(src.read(1 << 20))
+    with pytest.raises(WeightsError, match="truncated or corrupt"):
+        load_megaloc(bad)
+
+
+def test_renamed_tensor_is_listed(tmp_path):
+    path = tmp_path / "renamed.safetensors"
+    save_file({"aggregator.linear.biasX": torch.zeros(8448)}, str(path))
+    with pytest.raises(WeightsError) as err:
+        load_megaloc(path)
+    msg = str(err.value)
+    assert "189 missing" in msg and "1 unexpected: aggregator.linear.biasX" in msg
+    assert "184 more" in msg  # the first five are named, the rest counted
+
+
+def test_wrong_shape_is_listed(tmp_path, fill_rule_weights):
+    sd = load_state_dict(fill_rule_weights)
+    sd["aggregator.linear.bias"] = torch.zeros(10)
+    path = tmp_path / "shape.pt"
+    torch.save(sd, path)
+    with pytest.raises(WeightsError, match=r"1 mis-shaped: aggregator.linear.bias \(10,\)"):
+        load_megaloc(path)
+
+
+def test_pickle_with_objects_is_refused(tmp_path):
+    path = tmp_path / "evil.pt"
+    torch.save({"state_dict": {"x": torch.zeros(1)}, "obj": object()}, path)
+    with pytest.raises(WeightsError, match="weights_only"):
+        load_state_dict(path)
+
+
+def test_unknown_suffix(tmp_path):
+    path = tmp_path / "weights.bin"
+    path.write_bytes(b"0")
+    with pytest.raises(WeightsError, match="unknown weights format"):
+        load_state_dict(path)
+
+
+def test_offline_without_weights_gives_one_clear_message(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != ENV_VAR}
+    env.update(HF_HUB_OFFLINE="1", HF_HOME=str(tmp_path / "hf"))
+    code = "from megaloc_sfm.weights import resolve_weights; resolve_weights()"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode != 0 and "--weights" in out.stderr and ENV_VAR in out.stderr
