@@ -162,7 +162,7 @@ def num_patches(height: int, width: int) -> int:
 
 def round_to_patch(side: int) -> int:
     """Nearest multiple of 14, as the published model rounds non-multiple sides."""
-    return max(PATCH, int(round(side / PATCH)) * PATCH) if side % PATCH else side
+    return max(PATCH, round(side / PATCH) * PATCH) if side % PATCH else side
 
 
 __all__ = ["PATCH", "DINOv2", "num_patches", "round_to_patch"]

@@ -29,7 +29,7 @@ __all__ = [
 
 
 class Aggregator(nn.Module):
-    """SALAD followed by the linear 16640 -> 8448 projection (``aggregator.*`` in the checkpoint)."""
+    """SALAD, then the linear 16640 -> 8448 projection (``aggregator.*`` in the checkpoint)."""
 
     def __init__(self, fused: bool = True) -> None:
         super().__init__()
