@@ -97,3 +97,46 @@ def test_offline_without_weights_gives_one_clear_message(tmp_path):
     code = "from megaloc_sfm.weights import resolve_weights; resolve_weights()"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode != 0 and "--weights" in out.stderr and ENV_VAR in out.stderr
+
+
+def _cli_env(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != ENV_VAR}
+    env.update(HF_HUB_OFFLINE="1", HF_HOME=str(tmp_path / "hf"))
+    return env
+
+
+def test_cli_without_weights_exits_2_without_traceback(tmp_path, data_dir):
+    cmd = [
+        sys.executable,
+        "-m",
+        "megaloc_sfm.cli.extract",
+        "--images",
+        str(data_dir / "sacre_coeur"),
+    ]
+    cmd += ["--output", str(tmp_path / "d.h5")]
+    out = subprocess.run(cmd, env=_cli_env(tmp_path), capture_output=True, text=True)
+    assert out.returncode == 2, out.stderr
+    assert "Traceback" not in out.stderr
+    assert "--weights" in out.stderr and ENV_VAR in out.stderr
+    assert not (tmp_path / "d.h5").exists()
+
+
+def test_cli_loads_wrapped_pth(tmp_path, data_dir, fill_rule_weights):
+    sd = load_state_dict(fill_rule_weights)
+    path = tmp_path / "wrapped.pth"
+    torch.save({"model": {f"module.{k}": v for k, v in sd.items()}}, path)
+    del sd
+    images = tmp_path / "images"
+    images.mkdir()
+    (images / "a.jpg").write_bytes(
+        (data_dir / "sacre_coeur" / "03903474_1471484089.jpg").read_bytes()
+    )
+    cmd = [sys.executable, "-m", "megaloc_sfm.cli.extract", "--images", str(images)]
+    cmd += ["--output", str(tmp_path / "d.h5"), "--weights", str(path), "--conf", "megaloc-168"]
+    out = subprocess.run(cmd, env=_cli_env(tmp_path), capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    from megaloc_sfm.io.h5 import read_attrs, read_descriptors
+
+    names, desc = read_descriptors(tmp_path / "d.h5")
+    assert names == ["a.jpg"] and desc.shape == (1, 8448)
+    assert str(path.resolve()) in str(read_attrs(tmp_path / "d.h5"))
