@@ -106,7 +106,9 @@ class SALAD(nn.Module):
                 f"({feats.shape[-2]}x{feats.shape[-1]} patches)"
             )
         f = self.cluster_features(feats).flatten(2)  # [B, D, N]
-        p = matching_probs(self.score(feats).flatten(2), self.dust_bin, self.sinkhorn_iters)
+        # The transport runs in float32 even under autocast: logsumexp in half precision drifts.
+        scores = self.score(feats).flatten(2).float()
+        p = matching_probs(scores, self.dust_bin.float(), self.sinkhorn_iters)
         t = self.token_features(token)  # [B, T]
         if self.fused:
             agg = torch.einsum("bdn,bkn->bdk", f, p.to(f.dtype))  # [B, D, K]
