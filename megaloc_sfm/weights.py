@@ -196,6 +196,7 @@ def load_megaloc(
     check_state_dict(sd, expected, info.path)
     model.load_state_dict({k: v.float() for k, v in sd.items()}, strict=True, assign=True)
     logger.info("loaded MegaLoc weights from %s", info.description)
+    model.weights_info = info  # read by the stages that record where descriptors came from
     return model.to(device).eval(), info
 
 

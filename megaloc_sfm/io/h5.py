@@ -38,13 +38,16 @@ def _open(path: Path) -> h5py.File:
 def list_names(path: str | Path, key: str = DESCRIPTOR_KEY) -> list[str]:
     """Names of the images that have ``key`` in the file, sorted (hloc's ``visititems`` walk)."""
     names: list[str] = []
+    tail = ("/" + key).encode()
 
-    def visit(name: str, obj: h5py.HLObject) -> None:
-        if isinstance(obj, h5py.Dataset) and name.rsplit("/", 1)[-1] == key:
-            names.append(obj.parent.name.strip("/"))
+    # h5o.visit with object info: the same walk as hloc's visititems, without
+    # creating a Python object (and a File) per node, which is ~5x slower
+    def visit(name: bytes, info: h5py.h5o.ObjInfo) -> None:
+        if info.type == h5py.h5o.TYPE_DATASET and name.endswith(tail):
+            names.append(name[: -len(tail)].decode())
 
     with _open(Path(path)) as fd:
-        fd.visititems(visit)
+        h5py.h5o.visit(fd.id, visit, info=True)
     return sorted(set(names))
 
 
@@ -93,10 +96,11 @@ def read_descriptors(
     for f, idx in by_file.items():
         with _open(f) as fd:
             for i in idx:
-                vec = fd[wanted[i]][key][()]
+                # low-level open + read into the output row (no intermediate array)
+                ds = h5py.h5d.open(fd.id, f"{wanted[i]}/{key}".encode())
                 if out is None:
-                    out = np.empty((len(wanted), vec.shape[-1]), np.float32)
-                out[i] = vec
+                    out = np.empty((len(wanted), ds.shape[-1]), np.float32)
+                ds.read(h5py.h5s.ALL, h5py.h5s.ALL, out[i])
     assert out is not None
     return wanted, out
 

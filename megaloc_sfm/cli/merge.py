@@ -1,0 +1,50 @@
+"""megaloc-merge: join descriptor files (e.g. torchrun shards) into one."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+
+from .common import add_common_args, run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="megaloc-merge",
+        description="Join descriptor files made with the same weights and preprocessing, e.g. "
+        "the shards FILE.rank{r}-of-{w}.h5 that megaloc-extract writes under torchrun. A name "
+        "in several inputs must have the same descriptor. An existing --output is completed "
+        "unless --overwrite.",
+    )
+    p.add_argument("--output", required=True, help="the joined descriptor file (.h5)")
+    p.add_argument(
+        "inputs",
+        nargs="*",
+        help="descriptor files to join; default: every shard OUTPUT_STEM.rank*-of-W.h5 next to "
+        "--output (all ranks must be there)",
+    )
+    p.add_argument(
+        "--atol", type=float, default=1e-5, help="tolerance for duplicate names (default 1e-5)"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace --output instead of adding")
+    add_common_args(p, weights=False)
+    return p
+
+
+def _body(args: argparse.Namespace) -> int:
+    from ..io.h5 import list_names
+    from ..merge import find_shards
+    from ..merge import main as merge
+
+    inputs = args.inputs or find_shards(args.output)
+    out = merge({"atol": args.atol}, inputs, args.output, overwrite=args.overwrite)
+    print(f"{out}: {len(list_names(out))} descriptors from {len(inputs)} file(s)")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(build_parser(), _body, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,386 @@
+"""Stage: images -> MegaLoc global descriptors in hloc's HDF5 layout.
+
+Presets (hloc style, each carrying its output name):
+
+- ``megaloc`` (default): every image resized to 322x322, the paper's inference size.
+- ``megaloc-<N>``: square N x N (N a multiple of 14, e.g. ``megaloc-224``).
+- ``megaloc-max<N>``: aspect ratio kept, long side N (hloc's ``resize_max``;
+  images are only shrunk unless ``resize_force``), both sides rounded to
+  multiples of 14.
+
+Resizing is bilinear and antialiased, on the RGB image converted to float in
+[0, 1], followed by ImageNet normalisation. The file layout, attributes and
+crash-safety are described in :mod:`megaloc_sfm.io.h5` and
+:mod:`megaloc_sfm.extract_io`.
+
+Several processes (``torchrun``): with ``RANK``/``WORLD_SIZE`` set (or
+``shard=(rank, world_size)``), a process takes ``images[rank::world_size]`` of
+the sorted names and writes ``FILE.rank{rank}-of-{world_size}.h5`` next to
+``FILE.h5`` (join them with ``megaloc-merge``); it uses ``cuda:LOCAL_RANK``.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from .config import ConfigError, merge_conf
+from .extract_env import (
+    PRECISIONS,
+    ExtractError,
+    autocast_for,
+    file_attrs,
+    pick_device,
+    shard_from_env,
+)
+from .extract_io import DescriptorWriter, check_compatible, remove_outputs, shard_path
+from .io.h5 import list_names, read_attrs
+from .io.images import ImageReadError, list_images, read_image
+from .models.megaloc import IMAGENET_MEAN, IMAGENET_STD, PATCH
+
+__all__ = [
+    "PRECISIONS",
+    "ExtractError",
+    "ExtractReport",
+    "confs",
+    "default_conf",
+    "get_conf",
+    "main",
+    "preprocess",
+    "run",
+    "target_size",
+]
+
+logger = logging.getLogger(__name__)
+
+MIN_PATCHES = 65  # SALAD's minimum (the model raises ValueError below it)
+
+default_conf: dict[str, Any] = {
+    "output": "global-feats-megaloc",
+    "model": {"name": "megaloc"},
+    "preprocessing": {
+        "resize": 322,  # square side; None to keep the aspect ratio
+        "resize_max": None,  # long side (hloc's resize_max), with resize None
+        "resize_force": False,  # also enlarge images smaller than resize_max
+        "interpolation": "bilinear",
+        "antialias": True,
+        "exif_orientation": True,
+    },
+    "batch_size": 8,
+    "num_workers": 2,
+    "device": "auto",
+    "precision": "fp32",
+    "as_half": False,
+    "fold_every": 2048,
+}
+
+
+def _square(n: int) -> dict[str, Any]:
+    return merge_conf(
+        default_conf, {"output": f"global-feats-megaloc-{n}", "preprocessing": {"resize": n}}
+    )
+
+
+def _max(n: int) -> dict[str, Any]:
+    return merge_conf(
+        default_conf,
+        {
+            "output": f"global-feats-megaloc-max{n}",
+            "preprocessing": {"resize": None, "resize_max": n},
+        },
+    )
+
+
+confs: dict[str, dict[str, Any]] = {
+    "megaloc": copy.deepcopy(default_conf),
+    "megaloc-224": _square(224),
+    "megaloc-168": _square(168),
+    "megaloc-max224": _max(224),
+    "megaloc-max322": _max(322),
+    "megaloc-max512": _max(512),
+    "megaloc-max1024": _max(1024),
+}
+
+
+@dataclass
+class ExtractReport:
+    """What one run did. ``extracted``/``skipped`` are names; ``failed`` maps name -> reason."""
+
+    output: Path
+    extracted: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
+
+
+def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """A preset by name (any ``megaloc-<N>``/``megaloc-max<N>``), or a dict merged strictly."""
+    if conf is None:
+        return copy.deepcopy(default_conf)
+    if isinstance(conf, str):
+        if conf in confs:
+            return copy.deepcopy(confs[conf])
+        m = re.fullmatch(r"megaloc-(max)?(\d+)", conf)
+        if not m:
+            raise ConfigError(
+                f"unknown preset '{conf}'; known: {', '.join(confs)} (or megaloc-<N>, "
+                "megaloc-max<N>)"
+            )
+        out = _max(int(m.group(2))) if m.group(1) else _square(int(m.group(2)))
+    else:
+        out = merge_conf(default_conf, conf)
+    validate(out)
+    return out
+
+
+def validate(conf: Mapping[str, Any]) -> None:
+    """Raise ConfigError on values the stage cannot use."""
+    p = conf["preprocessing"]
+    if p["resize"] is not None and p["resize_max"] is not None:
+        raise ConfigError("set either preprocessing.resize or preprocessing.resize_max, not both")
+    for key in ("resize", "resize_max"):
+        v = p[key]
+        if v is not None and (not isinstance(v, int) or v < PATCH):
+            raise ConfigError(f"preprocessing.{key} must be an integer >= {PATCH}, got {v!r}")
+    if p["resize"] is not None and (round(p["resize"] / PATCH) ** 2) < MIN_PATCHES:
+        raise ConfigError(
+            f"preprocessing.resize={p['resize']} is too small for MegaLoc (at least 126 = 9x14)"
+        )
+    if p["interpolation"] not in ("bilinear", "bicubic", "area", "nearest"):
+        raise ConfigError(f"preprocessing.interpolation '{p['interpolation']}' is not supported")
+    if conf["precision"] not in PRECISIONS:
+        raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}")
+    if int(conf["batch_size"]) < 1 or int(conf["num_workers"]) < 0:
+        raise ConfigError("batch_size must be >= 1 and num_workers >= 0")
+
+
+def target_size(height: int, width: int, prep: Mapping[str, Any]) -> tuple[int, int]:
+    """The network input size ``(H, W)`` for an image of ``height x width``.
+
+    Both sides are multiples of 14 with at least 65 patches in all.
+    """
+    if prep["resize"] is not None:
+        side = max(1, round(prep["resize"] / PATCH)) * PATCH
+        return side, side
+    scale = 1.0
+    if prep["resize_max"] is not None:
+        scale = prep["resize_max"] / max(height, width)
+        if scale > 1.0 and not prep["resize_force"]:
+            scale = 1.0
+    ph = max(1, round(height * scale / PATCH))
+    pw = max(1, round(width * scale / PATCH))
+    if ph * pw < MIN_PATCHES:  # very small or elongated images: grow the short side
+        if ph <= pw:
+            ph = max(ph, math.ceil(MIN_PATCHES / pw))
+        else:
+            pw = max(pw, math.ceil(MIN_PATCHES / ph))
+        while ph * pw < MIN_PATCHES:
+            ph, pw = ph + 1, pw + 1
+    return ph * PATCH, pw * PATCH
+
+
+def preprocess(image: np.ndarray, conf: Mapping[str, Any]) -> torch.Tensor:
+    """``uint8 [H, W, 3]`` RGB -> normalised float ``[3, H', W']`` (see :func:`target_size`).
+
+    ``conf`` is the stage conf or its ``preprocessing`` part.
+    """
+    prep = conf.get("preprocessing", conf)
+    x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+    size = target_size(image.shape[0], image.shape[1], prep)
+    if size != tuple(x.shape[-2:]):
+        mode = prep["interpolation"]
+        kwargs: dict[str, Any] = {"mode": mode}
+        if mode in ("bilinear", "bicubic"):
+            kwargs.update(align_corners=False, antialias=bool(prep["antialias"]))
+        x = F.interpolate(x[None], size=size, **kwargs)[0]
+    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    return (x - mean) / std
+
+
+class ImageDataset(torch.utils.data.Dataset):
+    """Reads and preprocesses images; a failure becomes an item with its reason.
+
+    Items: ``(name, tensor [3, H, W] or None, (w, h) of the original, error or "")``.
+    """
+
+    def __init__(self, root: Path, names: Sequence[str], conf: Mapping[str, Any]) -> None:
+        self.root, self.names, self.prep = Path(root), list(names), dict(conf["preprocessing"])
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __getitem__(self, i: int) -> tuple[str, torch.Tensor | None, tuple[int, int], str]:
+        name = self.names[i]
+        try:
+            img = read_image(self.root / name, exif_orientation=self.prep["exif_orientation"])
+        except ImageReadError as err:
+            return name, None, (0, 0), str(err)
+        return name, preprocess(img, self.prep), (img.shape[1], img.shape[0]), ""
+
+
+def _worker_init(_: int) -> None:
+    torch.set_num_threads(1)
+
+
+def run(
+    conf: str | Mapping[str, Any] | None,
+    image_dir: str | Path,
+    output: str | Path,
+    *,
+    image_list: str | Path | Sequence[str] | None = None,
+    weights: str | Path | None = None,
+    model: torch.nn.Module | None = None,
+    weights_info: Any = None,
+    overwrite: bool = False,
+    shard: tuple[int, int] | None = None,
+) -> ExtractReport:
+    """Extract the descriptors of every image not yet in ``output``.
+
+    Args:
+        conf: a preset name or a conf dict (see ``default_conf``).
+        image_dir: the image folder; ``image_list`` restricts it.
+        output: the HDF5 file (created, or completed when it exists).
+        weights: checkpoint path (else ``$MEGALOC_WEIGHTS``, then the hub).
+        model: an already loaded MegaLoc (used on its own device); then
+            ``weights_info`` (a WeightsInfo), or ``model.weights_info``, says
+            which weights it holds. Without either, weights are not checked.
+        overwrite: start the file anew instead of completing it.
+        shard: ``(rank, world_size)``; None reads torchrun's ``RANK``/``WORLD_SIZE``.
+    Returns:
+        an ExtractReport; failures (unreadable images) are listed, not raised.
+    """
+    conf = get_conf(conf)
+    image_dir, output = Path(image_dir), Path(output)
+    names = list_images(image_dir, image_list)  # refuses whitespace names before any work
+    rank, world, local = shard_from_env() if shard is None else (shard[0], shard[1], shard[0])
+    out = shard_path(output, rank, world) if world > 1 else output
+    names = names[rank::world]
+    device = (
+        next(model.parameters()).device if model is not None else pick_device(conf["device"], local)
+    )
+    autocast_for(conf["precision"], device)  # unsupported precision: refused before any work
+    if overwrite:
+        remove_outputs(out)
+    if model is None:
+        from .weights import load_megaloc
+
+        model, weights_info = load_megaloc(weights, device=device)
+    elif weights_info is None:
+        weights_info = getattr(model, "weights_info", None)
+        if weights_info is None:
+            logger.warning("model passed without weights_info: weights are not recorded/checked")
+    attrs = file_attrs(conf, weights_info)
+    if world > 1:
+        attrs["shard"] = f"{rank}/{world}"
+    writer = DescriptorWriter(out, attrs, fold_every=conf["fold_every"])
+    done = writer.open()
+    if world > 1 and output.exists():  # names of an earlier merged file count as done
+        check_compatible(output, read_attrs(output), attrs, "Pass --overwrite or another --output.")
+        done |= set(list_names(output))
+    report = ExtractReport(output=out, skipped=[n for n in names if n in done])
+    todo = [n for n in names if n not in done]
+    if report.skipped:
+        logger.info("%d image(s) already in %s are skipped", len(report.skipped), out)
+    try:
+        if todo:
+            _extract(conf, model, device, image_dir, todo, writer, report)
+    finally:
+        writer.close()
+    _summary(report, len(names))
+    return report
+
+
+def _extract(
+    conf: Mapping[str, Any],
+    model: torch.nn.Module,
+    device: torch.device,
+    image_dir: Path,
+    todo: list[str],
+    writer: DescriptorWriter,
+    report: ExtractReport,
+) -> None:
+    """Read, batch by network input size, describe and journal ``todo``."""
+    workers = min(int(conf["num_workers"]), len(todo))
+    loader = DataLoader(
+        ImageDataset(image_dir, todo, conf),
+        batch_size=None,  # one image per item; batches are formed by size below
+        shuffle=False,
+        num_workers=workers,
+        worker_init_fn=_worker_init if workers else None,
+        pin_memory=device.type == "cuda",
+        persistent_workers=False,
+    )
+    bs = int(conf["batch_size"])
+    buckets: dict[tuple[int, int], list[tuple[str, torch.Tensor, tuple[int, int]]]] = {}
+
+    def flush(key: tuple[int, int]) -> None:
+        items = buckets.pop(key)
+        x = torch.stack([t for _, t, _ in items]).to(device, non_blocking=True)
+        with torch.inference_mode(), autocast_for(conf["precision"], device):
+            y = model(x)
+        y = y.float()
+        if conf["precision"] != "fp32":
+            y = F.normalize(y, dim=-1)
+        desc = y.cpu().numpy().astype(np.float16 if conf["as_half"] else np.float32)
+        writer.add([n for n, _, _ in items], desc, np.array([s for _, _, s in items]))
+        report.extracted.extend(n for n, _, _ in items)
+        bar.update(len(items))
+
+    with tqdm(total=len(todo), unit="img", desc="megaloc-extract", disable=None) as bar:
+        for name, tensor, size, error in loader:
+            if tensor is None:
+                logger.error("skipped %s", error)
+                report.failed[name] = error
+                bar.update(1)
+                continue
+            key = (int(tensor.shape[-2]), int(tensor.shape[-1]))
+            buckets.setdefault(key, []).append((name, tensor, (int(size[0]), int(size[1]))))
+            if len(buckets[key]) >= bs:
+                flush(key)
+            elif sum(map(len, buckets.values())) >= 4 * bs:  # many sizes: bound the memory
+                flush(max(buckets, key=lambda k: len(buckets[k])))
+        for key in list(buckets):
+            flush(key)
+
+
+def _summary(report: ExtractReport, total: int) -> None:
+    logger.info(
+        "%s: %d extracted, %d already there, %d failed (of %d)",
+        report.output,
+        len(report.extracted),
+        len(report.skipped),
+        len(report.failed),
+        total,
+    )
+    if report.failed:
+        logger.error(
+            "%d image(s) could not be read and have no descriptor:\n  %s",
+            len(report.failed),
+            "\n  ".join(f"{n}: {r}" for n, r in sorted(report.failed.items())),
+        )
+
+
+def main(
+    conf: str | Mapping[str, Any] | None,
+    image_dir: str | Path,
+    output: str | Path,
+    **kwargs: Any,
+) -> Path:
+    """Like :func:`run` (same arguments); returns the path of the file written."""
+    return run(conf, image_dir, output, **kwargs).output

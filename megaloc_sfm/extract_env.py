@@ -1,0 +1,86 @@
+"""Where and how megaloc-extract runs: torchrun shards, devices, precision, file attributes."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .errors import UserError
+from .models.megaloc import DESCRIPTOR_DIM
+
+PRECISIONS = ("fp32", "bf16", "fp16")
+
+
+class ExtractError(UserError, RuntimeError):
+    """A setting the device or the run cannot honour."""
+
+
+def shard_from_env() -> tuple[int, int, int]:
+    """``(rank, world_size, local_rank)`` from torchrun's variables; ``(0, 1, 0)`` without."""
+    try:
+        rank = int(os.environ.get("RANK", 0))
+        world = int(os.environ.get("WORLD_SIZE", 1))
+        local = int(os.environ.get("LOCAL_RANK", rank))
+    except ValueError as err:
+        raise ExtractError(f"RANK/WORLD_SIZE/LOCAL_RANK must be integers ({err})") from err
+    if world < 1 or not 0 <= rank < world:
+        raise ExtractError(f"invalid RANK={rank} for WORLD_SIZE={world}")
+    return rank, world, local
+
+
+def pick_device(name: str, local_rank: int = 0) -> torch.device:
+    """``auto`` -> ``cuda:LOCAL_RANK`` when CUDA is there, else the CPU."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        name = f"cuda:{local_rank % max(1, torch.cuda.device_count())}"
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ExtractError("--device cuda was asked for but CUDA is not available; use cpu")
+    return dev
+
+
+def autocast_for(precision: str, device: torch.device):
+    """The autocast context for ``precision`` on ``device`` (ExtractError if unsupported)."""
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+    if device.type == "cpu" and precision == "fp16":
+        raise ExtractError("--precision fp16 needs a CUDA device; on the CPU use bf16 or fp32")
+    if device.type == "cuda" and precision == "bf16" and not torch.cuda.is_bf16_supported():
+        raise ExtractError("this GPU does not support bf16; use --precision fp16 or fp32")
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+def file_attrs(conf: Mapping[str, Any], info: Any) -> dict[str, Any]:
+    """The attributes recorded in the descriptor file."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        ver = version("megaloc_sfm")
+    except PackageNotFoundError:  # pragma: no cover - not installed
+        ver = "unknown"
+    attrs: dict[str, Any] = {
+        "model": conf["model"]["name"],
+        "descriptor_dim": DESCRIPTOR_DIM,
+        "preprocessing": json.dumps(dict(conf["preprocessing"]), sort_keys=True),
+        "conf": json.dumps(dict(conf), sort_keys=True),
+        "precision": conf["precision"],
+        "dtype": "float16" if conf["as_half"] else "float32",
+        "created_by": f"megaloc_sfm {ver}",
+    }
+    if info is not None:
+        attrs.update(info.as_attrs())
+        if not attrs.get("weights_sha256") and getattr(info, "path", None):
+            from .weights import sha256_file
+
+            attrs["weights_sha256"] = sha256_file(Path(info.path))
+    else:
+        attrs.update(weights="", weights_source="", weights_sha256="", weights_revision="")
+    return attrs

@@ -1,0 +1,311 @@
+"""Crash-safe, resumable writing of descriptor files.
+
+HDF5 files are not safe against a kill in the middle of a write (the file can
+be left unreadable), so the descriptor file is never written in place:
+
+1. Each finished batch goes to a journal file ``FILE.h5.partial/batch-NNNNNNNN.npz``,
+   written under a temporary name, flushed to disk and renamed (an atomic step),
+   so a journal file is either complete or absent.
+2. Journals are *folded* into the HDF5 file by copying it to
+   ``FILE.h5.partial/fold.h5.tmp``, adding the journals' entries there and
+   ``os.replace``-ing the copy onto ``FILE.h5``; only then are the journals
+   deleted. A kill at any step leaves either the old or the new file, plus
+   journals whose names are skipped if they are already in the file.
+3. Folding happens at the start of a resumed run, at the end of a run, and
+   whenever the journal holds at least ``max(fold_every, entries in FILE.h5)``
+   descriptors (the geometric rule keeps the total copying within about twice
+   the file's final size).
+
+``FILE.h5.partial/meta.json`` records the attributes of the run that started
+the journal, so that a run with other weights or preprocessing is refused even
+before anything was folded; ``FILE.h5.partial/lock`` keeps two runs from
+writing the same file at once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from .errors import UserError
+from .io.h5 import DescriptorFileError, list_names, read_attrs, write_attrs, write_entries
+
+logger = logging.getLogger(__name__)
+
+JOURNAL_SUFFIX = ".partial"
+#: attributes that must agree for descriptors to share a file
+COMPAT_KEYS = ("model", "descriptor_dim", "weights", "preprocessing")
+#: attributes whose values are joined (``"bf16,fp32"``) when runs differ
+UNION_KEYS = ("precision", "dtype")
+
+
+class IncompatibleFileError(UserError, ValueError):
+    """An existing descriptor file made with other weights, model or preprocessing."""
+
+
+class FileBusyError(UserError, RuntimeError):
+    """Another process is writing the same descriptor file."""
+
+
+def journal_dir(output: Path) -> Path:
+    """``FILE.h5`` -> ``FILE.h5.partial`` (the journal of an unfinished run)."""
+    return output.with_name(output.name + JOURNAL_SUFFIX)
+
+
+def shard_path(output: Path, rank: int, world_size: int) -> Path:
+    """The shard written by one process: ``dir/FILE.h5`` -> ``dir/FILE.rank{r}-of-{w}.h5``."""
+    return output.with_name(f"{output.stem}.rank{rank}-of-{world_size}{output.suffix}")
+
+
+def differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """The settings of ``COMPAT_KEYS`` on which two attribute sets disagree, described.
+
+    Weights are compared by SHA-256 when both sides have one, else by description.
+    """
+    out = []
+    for key in COMPAT_KEYS:
+        if key == "weights":
+            a, b = old.get("weights_sha256") or "", new.get("weights_sha256") or ""
+            if a and b:
+                if a != b:
+                    out.append(
+                        f"weights: sha256 {a[:12]}... ({old.get('weights')}) in the file, "
+                        f"{b[:12]}... ({new.get('weights')}) now"
+                    )
+                continue
+            if not new.get("weights") or not old.get("weights"):
+                continue
+        a, b = old.get(key), new.get(key)
+        if str(a) == str(b):
+            continue
+        if key == "preprocessing":
+            try:
+                pa, pb = json.loads(a), json.loads(b)
+            except (TypeError, ValueError):
+                pa = pb = None
+            if isinstance(pa, dict) and isinstance(pb, dict):
+                out.extend(
+                    f"preprocessing.{k}: {pa.get(k)} in the file, {pb.get(k)} now"
+                    for k in sorted(set(pa) | set(pb))
+                    if pa.get(k) != pb.get(k)
+                )
+                continue
+        out.append(f"{key}: {a} in the file, {b} now")
+    return out
+
+
+def check_compatible(path: Path, old: dict[str, Any], new: dict[str, Any], hint: str) -> None:
+    """Raise IncompatibleFileError naming ``path`` and each differing setting."""
+    diff = differences(old, new)
+    if diff:
+        raise IncompatibleFileError(
+            f"{path} was made with other settings, so new descriptors cannot be added to it: "
+            + "; ".join(diff)
+            + f". {hint}"
+        )
+
+
+def merge_attrs(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """``new`` over ``old``, with the ``UNION_KEYS`` values of both kept."""
+    out = {**old, **new}
+    for key in UNION_KEYS:
+        vals = {v for d in (old, new) for v in str(d.get(key) or "").split(",") if v}
+        if vals:
+            out[key] = ",".join(sorted(vals))
+    return out
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _atomic_bytes(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class DescriptorWriter:
+    """Resumable writer of one descriptor file (see the module docstring).
+
+    Usage: ``done = writer.open()``, then ``writer.add(...)`` per batch and
+    ``writer.close()`` (also after an error: it folds what was finished).
+
+    Args:
+        output: the HDF5 file.
+        attrs: file attributes of this run (model, weights, preprocessing, ...).
+        fold_every: journal size (descriptors) that triggers a fold, at least.
+        hint: what the user can do when the file is incompatible.
+    """
+
+    def __init__(
+        self,
+        output: Path,
+        attrs: dict[str, Any],
+        *,
+        fold_every: int = 2048,
+        hint: str = "Pass --overwrite to start the file anew, or choose another --output.",
+    ) -> None:
+        self.output = Path(output)
+        self.attrs = dict(attrs)
+        self.fold_every = max(1, int(fold_every))
+        self.hint = hint
+        self.dir = journal_dir(self.output)
+        self._lock: Any = None
+        self._pending = 0
+        self._in_file = 0
+        self._seq = 0
+
+    # -- life cycle ------------------------------------------------------------------------------
+
+    def open(self) -> set[str]:
+        """Lock, check compatibility, fold a previous run's journal; return the names done."""
+        created = not self.dir.exists()
+        self.dir.mkdir(parents=True, exist_ok=True)
+        try:
+            return self._open()
+        except BaseException:
+            self._release_lock()
+            if created:  # leave no trace of a refused run
+                shutil.rmtree(self.dir, ignore_errors=True)
+            raise
+
+    def _open(self) -> set[str]:
+        self._acquire_lock()
+        meta = self.dir / "meta.json"
+        if self.output.exists():
+            try:
+                existing = read_attrs(self.output)
+            except DescriptorFileError as err:
+                raise DescriptorFileError(
+                    f"{self.output} exists but is not a readable HDF5 file ({err.__cause__}); "
+                    f"{self.hint}"
+                ) from err
+            check_compatible(self.output, existing, self.attrs, self.hint)
+        if meta.exists():
+            try:
+                old = json.loads(meta.read_text())
+            except ValueError:
+                old = None
+            if old is not None:
+                check_compatible(self.output, old, self.attrs, self.hint)
+        for stale in self.dir.glob("*.tmp"):
+            stale.unlink()
+        _atomic_bytes(meta, lambda f: f.write(json.dumps(self.attrs).encode()))
+        self.fold()
+        done = set(list_names(self.output)) if self.output.exists() else set()
+        self._in_file = len(done)
+        return done
+
+    def add(self, names: Sequence[str], descriptors: np.ndarray, image_sizes: np.ndarray) -> None:
+        """Journal one batch: ``descriptors [B, D]``, ``image_sizes [B, 2]`` (w, h)."""
+        if not len(names):
+            return
+        self._seq += 1
+        path = self.dir / f"batch-{self._seq:08d}.npz"
+        arrays = {
+            "names": np.array(list(names), dtype=str),
+            "descriptors": np.asarray(descriptors),
+            "image_sizes": np.asarray(image_sizes, dtype=np.int64),
+        }
+        _atomic_bytes(path, lambda f: np.savez(f, **arrays))
+        self._pending += len(names)
+        if self._pending >= max(self.fold_every, self._in_file):
+            self.fold()
+
+    def close(self) -> None:
+        """Fold the journal into the file, remove the journal and release the lock."""
+        try:
+            if self._lock is not None:
+                self.fold()
+                if not list(self.dir.glob("batch-*.npz")):
+                    shutil.rmtree(self.dir, ignore_errors=True)
+        finally:
+            self._release_lock()
+
+    # -- folding ---------------------------------------------------------------------------------
+
+    def _journals(self) -> list[Path]:
+        return sorted(self.dir.glob("batch-*.npz"))
+
+    def fold(self) -> int:
+        """Move every journal's entries into the HDF5 file (atomically). Returns entries added."""
+        journals = self._journals()
+        if journals:
+            self._seq = max(self._seq, int(journals[-1].stem.split("-")[1]))
+        if not journals and self.output.exists():
+            return 0
+        tmp = self.dir / "fold.h5.tmp"
+        if self.output.exists():
+            shutil.copyfile(self.output, tmp)
+            old = read_attrs(self.output)
+        else:
+            tmp.unlink(missing_ok=True)
+            old = {}
+        added = 0
+        with h5py.File(tmp, "a") as fd:
+            write_attrs(fd, merge_attrs(old, self.attrs))
+            for j in journals:
+                try:
+                    with np.load(j, allow_pickle=False) as z:
+                        names = [str(n) for n in z["names"]]
+                        added += write_entries(fd, names, z["descriptors"], z["image_sizes"])
+                except (OSError, ValueError, KeyError) as err:  # only on disk faults
+                    logger.warning("unreadable journal %s (%s); its images are redone", j, err)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, self.output)
+        _fsync_dir(self.output.parent)
+        for j in journals:
+            j.unlink(missing_ok=True)
+        self._in_file += added
+        self._pending = 0
+        if added:
+            logger.debug("folded %d descriptors into %s", added, self.output)
+        return added
+
+    # -- locking ---------------------------------------------------------------------------------
+
+    def _acquire_lock(self) -> None:
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX
+            return
+        f = open(self.dir / "lock", "a+")  # noqa: SIM115 - held for the writer's lifetime
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            f.close()
+            raise FileBusyError(
+                f"another process is writing {self.output} (lock {self.dir / 'lock'}); wait for "
+                "it to finish or choose another --output"
+            ) from err
+        self._lock = f
+
+    def _release_lock(self) -> None:
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+
+def remove_outputs(output: Path) -> None:
+    """Delete a descriptor file and its journal (for ``--overwrite``)."""
+    output.unlink(missing_ok=True)
+    shutil.rmtree(journal_dir(output), ignore_errors=True)

@@ -1,0 +1,224 @@
+"""Finding and reading images.
+
+Names are paths relative to the image folder in posix form (``sub/dir/a.jpg``),
+sorted, exactly as they appear in descriptor and pairs files.
+
+Every image is returned as RGB 8-bit (``uint8 [H, W, 3]``): grayscale, palette,
+RGBA/LA (alpha dropped), CMYK, 16-bit and 32-bit images are converted (16-bit
+values are scaled by 255/65535 and rounded).
+
+EXIF orientation: by default the orientation tag is applied, so the image is
+upright as a viewer shows it; this is what hloc's ``read_image`` (OpenCV
+``IMREAD_COLOR``) does, and the recorded ``image_size`` is then the size of the
+upright image. Pass ``exif_orientation=False`` for the stored pixel grid
+(what COLMAP reads). Files without the tag (or with orientation 1) are the
+same either way.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import UserError
+
+IMAGE_EXTENSIONS: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+_SHOWN = 20
+
+
+class ImageListError(UserError, ValueError):
+    """An image folder or list that cannot be used (missing, empty, bad names)."""
+
+
+class ImageReadError(UserError, OSError):
+    """One image file that cannot be decoded (corrupt, truncated, not an image)."""
+
+
+def _show(names: Sequence[str]) -> str:
+    shown = ", ".join(repr(n) for n in names[:_SHOWN])
+    return shown + (f" ... ({len(names) - _SHOWN} more)" if len(names) > _SHOWN else "")
+
+
+def check_names(names: Sequence[str], where: str) -> None:
+    """Refuse names that contain whitespace (pairs files are split on spaces).
+
+    Raises ImageListError listing every offending name.
+    """
+    bad = [n for n in names if any(c.isspace() for c in n)]
+    if bad:
+        raise ImageListError(
+            f"{len(bad)} image name(s) in {where} contain whitespace, which hloc and COLMAP "
+            f"pairs files cannot hold: {_show(bad)}. Rename these files (e.g. replace spaces "
+            "with '_') or leave them out with --image-list."
+        )
+
+
+def _is_image(name: str) -> bool:
+    return os.path.splitext(name)[1].lower() in IMAGE_EXTENSIONS
+
+
+def _read_list_file(path: Path) -> list[str]:
+    if not path.is_file():
+        raise ImageListError(f"image list not found: {path}")
+    names = []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            names.append(line)
+    return names
+
+
+def list_images(
+    root: str | Path, image_list: str | Path | Sequence[str] | None = None
+) -> list[str]:
+    """The images under ``root``, as sorted relative posix names.
+
+    Args:
+        root: the image folder, searched recursively (symlinked folders are
+            followed) for ``IMAGE_EXTENSIONS`` in any letter case.
+        image_list: restricts the search: a text file with one name per line
+            (``#`` comments and blank lines ignored) or a list of names,
+            relative to ``root``. Listed names must exist.
+    Raises:
+        ImageListError: missing folder/list/listed file, no image at all, or
+            names containing whitespace (all listed, before any work).
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise ImageListError(f"image folder not found: {root}")
+    if image_list is not None:
+        where = str(image_list) if isinstance(image_list, str | Path) else "the image list"
+        raw = (
+            _read_list_file(Path(image_list))
+            if isinstance(image_list, str | Path)
+            else [str(n).strip() for n in image_list]
+        )
+        names = sorted({Path(n).as_posix().removeprefix("./") for n in raw})
+        check_names(names, where)
+        missing = [n for n in names if not (root / n).is_file()]
+        if missing:
+            raise ImageListError(
+                f"{len(missing)} image(s) of {where} not found under {root}: {_show(missing)}"
+            )
+        if not names:
+            raise ImageListError(f"the image list {where} names no image")
+        return names
+    names = []
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        dirnames.sort()
+        rel = Path(dirpath).relative_to(root)
+        for f in filenames:
+            if _is_image(f):
+                names.append((rel / f).as_posix())
+    names.sort()
+    if not names:
+        raise ImageListError(
+            f"no image found in {root} (searched recursively for "
+            f"{', '.join(IMAGE_EXTENSIONS)} in any letter case)"
+        )
+    check_names(names, str(root))
+    return names
+
+
+def to_rgb8(array: np.ndarray, mode: str = "") -> np.ndarray:
+    """Convert a decoded array to ``uint8 [H, W, 3]`` RGB.
+
+    Args:
+        array: ``[H, W]`` (gray) or ``[H, W, C]`` with C in 1, 2 (gray+alpha),
+            3 (RGB) or 4 (RGBA), of dtype uint8, uint16, int32 or float.
+        mode: "" for RGB order, "bgr" for OpenCV's channel order.
+    """
+    a = np.asarray(array)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.dtype == np.uint8:
+        pass
+    elif a.dtype in (np.uint16, np.int32, np.uint32, np.int64) or a.dtype.kind in "iu":
+        hi = 65535.0 if a.max(initial=0) <= 65535 else float(a.max())
+        a = np.rint(np.clip(a.astype(np.float64), 0, None) * (255.0 / hi)).astype(np.uint8)
+    elif a.dtype.kind == "f":
+        scale = 255.0 if np.nanmax(a, initial=0.0) <= 1.0 else 1.0
+        a = np.rint(np.clip(np.nan_to_num(a) * scale, 0, 255)).astype(np.uint8)
+    elif a.dtype == np.bool_:
+        a = a.astype(np.uint8) * 255
+    else:
+        raise ValueError(f"unsupported pixel type {a.dtype}")
+    if a.ndim == 2:
+        return np.ascontiguousarray(np.repeat(a[..., None], 3, axis=2))
+    if a.ndim != 3 or a.shape[2] not in (2, 3, 4):
+        raise ValueError(f"unsupported image shape {a.shape}")
+    if a.shape[2] == 2:
+        return np.ascontiguousarray(np.repeat(a[..., :1], 3, axis=2))
+    a = a[..., :3]
+    if mode == "bgr":
+        a = a[..., ::-1]
+    return np.ascontiguousarray(a)
+
+
+def _read_pil(path: Path, exif_orientation: bool) -> np.ndarray:
+    from PIL import Image, ImageOps
+
+    with Image.open(path) as img:
+        img.load()  # decodes everything: a truncated file raises here
+        if exif_orientation:
+            img = ImageOps.exif_transpose(img)
+        if img.mode in ("RGB", "L", "LA", "RGBA"):
+            return to_rgb8(np.asarray(img))
+        if img.mode.startswith(("I", "F")):
+            arr = np.asarray(img)
+            if img.mode.startswith("I;16") or img.mode == "I":
+                arr = arr.astype(np.int64)
+            return to_rgb8(arr)
+        return to_rgb8(np.asarray(img.convert("RGB")))
+
+
+def _read_cv2(path: Path, exif_orientation: bool) -> np.ndarray | None:
+    import cv2
+
+    flags = cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH
+    if not exif_orientation:
+        flags |= cv2.IMREAD_IGNORE_ORIENTATION
+    data = np.fromfile(str(path), dtype=np.uint8)
+    if data.size == 0:
+        return None
+    arr = cv2.imdecode(data, flags)
+    if arr is None:
+        return None
+    return to_rgb8(arr, "bgr")
+
+
+def read_image(path: str | Path, *, exif_orientation: bool = True) -> np.ndarray:
+    """Read one image as RGB 8-bit.
+
+    Decoded with Pillow (which refuses truncated files); files Pillow cannot
+    identify (e.g. some 16-bit-per-channel TIFFs) are tried with OpenCV.
+
+    Returns:
+        ``uint8 [H, W, 3]`` RGB, C-contiguous.
+    Raises:
+        ImageReadError naming the file when it cannot be decoded.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise ImageReadError(f"image not found: {path}")
+    try:
+        out = _read_pil(path, exif_orientation)
+    except (UnidentifiedImageError, Image.DecompressionBombError, ValueError, TypeError) as err:
+        try:
+            out = _read_cv2(path, exif_orientation)
+        except Exception:
+            out = None
+        if out is None:
+            raise ImageReadError(f"cannot read image {path}: {err}") from err
+    except (OSError, SyntaxError, EOFError) as err:
+        raise ImageReadError(f"cannot read image {path}: {err}") from err
+    if not out.flags.writeable:  # arrays viewing Pillow's buffer are read-only
+        out = out.copy()
+    if out.shape[0] == 0 or out.shape[1] == 0:
+        raise ImageReadError(f"cannot read image {path}: it has no pixels")
+    return out

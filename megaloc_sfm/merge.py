@@ -1,0 +1,157 @@
+"""Stage: join descriptor files (e.g. the shards of a torchrun extraction) into one.
+
+Inputs must agree on model, weights and preprocessing (the attributes that
+``megaloc-extract`` records); a name found in several inputs must have the
+same descriptor there (within ``atol``), else the merge is refused. The output
+is written to a temporary file and renamed, so an interrupted merge leaves
+the previous output (if any) untouched. An existing output is completed (its
+entries kept) unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from .config import merge_conf
+from .errors import UserError
+from .extract_io import check_compatible, journal_dir, merge_attrs
+from .io.h5 import DESCRIPTOR_KEY, list_names, read_attrs, write_attrs
+
+logger = logging.getLogger(__name__)
+
+default_conf: dict[str, Any] = {
+    "atol": 1e-5,  # largest difference allowed between duplicates (float32 inputs)
+}
+_SHARD = re.compile(r"\.rank(\d+)-of-(\d+)$")
+
+
+class MergeError(UserError, ValueError):
+    """Inputs that cannot be joined (missing, unfinished, incompatible, conflicting)."""
+
+
+def find_shards(output: str | Path) -> list[Path]:
+    """The complete shard set ``FILE.rank{r}-of-{w}.h5`` of ``FILE.h5``, by rank.
+
+    Raises MergeError when there is none, several world sizes, or missing ranks.
+    """
+    output = Path(output)
+    found: dict[int, dict[int, Path]] = {}
+    for p in output.parent.glob(f"{output.stem}.rank*-of-*{output.suffix}"):
+        m = _SHARD.search(p.name[: len(p.name) - len(output.suffix)])
+        if m:
+            found.setdefault(int(m.group(2)), {})[int(m.group(1))] = p
+    if not found:
+        raise MergeError(
+            f"no shard {output.stem}.rank<r>-of-<w>{output.suffix} found in {output.parent}; "
+            "pass the shard files explicitly"
+        )
+    if len(found) > 1:
+        raise MergeError(
+            f"shards of several world sizes ({', '.join(map(str, sorted(found)))}) found for "
+            f"{output}; pass the shard files explicitly"
+        )
+    world, ranks = next(iter(found.items()))
+    missing = [r for r in range(world) if r not in ranks]
+    if missing:
+        raise MergeError(
+            f"shard set of {output} is incomplete: rank(s) {', '.join(map(str, missing))} of "
+            f"{world} missing; run megaloc-extract for them (RANK/WORLD_SIZE) first"
+        )
+    return [ranks[r] for r in range(world)]
+
+
+def _check_inputs(inputs: Sequence[Path]) -> list[dict[str, Any]]:
+    attrs = []
+    for p in inputs:
+        if not p.is_file():
+            raise MergeError(f"descriptor file not found: {p}")
+        if journal_dir(p).exists():
+            raise MergeError(
+                f"{p} belongs to an unfinished run ({journal_dir(p)} exists); rerun the same "
+                "megaloc-extract command to complete it before merging"
+            )
+        attrs.append(read_attrs(p))
+    for p, a in zip(inputs[1:], attrs[1:], strict=True):
+        check_compatible(
+            p, attrs[0], a, f"All inputs must come from the same settings as {inputs[0]}."
+        )
+    return attrs
+
+
+def main(
+    conf: Mapping[str, Any] | None,
+    inputs: Sequence[str | Path],
+    output: str | Path,
+    *,
+    overwrite: bool = False,
+) -> Path:
+    """Join ``inputs`` into ``output`` and return its path.
+
+    Args:
+        conf: ``{"atol": float}`` (see ``default_conf``).
+        inputs: descriptor files; the first one's attributes are the reference.
+        output: the joined file; when it exists it is completed (its entries
+            kept, its settings checked) unless ``overwrite``.
+    """
+    conf = merge_conf(default_conf, conf)
+    output = Path(output)
+    inputs = [Path(p) for p in inputs]
+    if not inputs:
+        raise MergeError("no input file to merge")
+    if output.exists() and not overwrite and output.resolve() not in {p.resolve() for p in inputs}:
+        inputs = [output, *inputs]
+    attrs = _check_inputs(inputs)
+    merged: dict[str, Any] = {}
+    for a in attrs:
+        merged = merge_attrs(merged, a) if merged else dict(a)
+    merged.pop("shard", None)
+
+    tmp = output.with_name(output.name + ".merge.tmp")
+    where: dict[str, Path] = {}
+    try:
+        with h5py.File(tmp, "w") as out:
+            write_attrs(out, merged)
+            for p in inputs:
+                _copy(p, out, where, float(conf["atol"]))
+        os.replace(tmp, output)
+    finally:
+        tmp.unlink(missing_ok=True)
+    logger.info("merged %d descriptors from %d file(s) into %s", len(where), len(inputs), output)
+    return output
+
+
+def _copy(src: Path, out: h5py.File, where: dict[str, Path], atol: float) -> None:
+    names = list_names(src)
+    with h5py.File(src, "r") as fd:
+        for name in names:
+            grp = fd[name]
+            vec = grp[DESCRIPTOR_KEY][()]
+            if name in where:
+                old = out[name][DESCRIPTOR_KEY][()]
+                tol = atol + (1e-3 if np.float16 in (old.dtype, vec.dtype) else 0.0)
+                if old.shape != vec.shape or not np.allclose(
+                    old.astype(np.float32), vec.astype(np.float32), rtol=0, atol=tol
+                ):
+                    diff = (
+                        float(np.abs(old.astype(np.float32) - vec.astype(np.float32)).max())
+                        if old.shape == vec.shape
+                        else "shape"
+                    )
+                    raise MergeError(
+                        f"'{name}' is in {where[name]} and {src} with different descriptors "
+                        f"(max difference {diff}); remove it from one of them"
+                    )
+                continue
+            dst = out.require_group(name)
+            dst.create_dataset(DESCRIPTOR_KEY, data=vec)
+            if "image_size" in grp:
+                dst.create_dataset("image_size", data=grp["image_size"][()])
+            where[name] = src

@@ -1,0 +1,410 @@
+"""megaloc-extract on real photos with the fill-rule checkpoint: layout, values, safety."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from PIL import Image
+
+from megaloc_sfm.cli.extract import main as cli_main
+from megaloc_sfm.extract import ExtractError, get_conf, run, target_size
+from megaloc_sfm.extract_io import IncompatibleFileError, journal_dir
+from megaloc_sfm.io.h5 import list_names, read_attrs, read_descriptors
+from megaloc_sfm.models.megaloc import IMAGENET_MEAN, IMAGENET_STD
+from megaloc_sfm.weights import WeightsInfo, resolve_weights
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = "megaloc-max224"  # small, and mixed sizes exercise batching by size
+SOURCES = {
+    "a/sacre.jpg": "sacre_coeur/02928139_3448003521.jpg",  # portrait 780x1063
+    "lund.jpg": "lund/images/01.jpg",  # 1024x768
+    "sacre2.jpg": "sacre_coeur/03903474_1471484089.jpg",  # 1080x695
+    "b/c/corridor.jpg": "corridor/query/0000000.jpg",  # 160x120: not enlarged
+}
+
+
+def hloc_names(path: Path) -> list[str]:
+    """hloc's list_h5_names: every dataset's parent group, via visititems."""
+    names = []
+    with h5py.File(str(path), "r", libver="latest") as fd:
+
+        def visit(_: str, obj: object) -> None:
+            if isinstance(obj, h5py.Dataset):
+                names.append(obj.parent.name.strip("/"))
+
+        fd.visititems(visit)
+    return sorted(set(names))
+
+
+def hloc_descriptors(path: Path, names: list[str]) -> np.ndarray:
+    """hloc's pairs_from_retrieval.get_descriptors."""
+    with h5py.File(str(path), "r", libver="latest") as fd:
+        return np.stack([fd[n]["global_descriptor"].__array__() for n in names]).astype(np.float32)
+
+
+def independent_input(path: Path, size: tuple[int, int]) -> torch.Tensor:
+    """OpenCV decode -> float [0, 1] -> antialiased bilinear resize -> ImageNet normalisation."""
+    rgb = cv2.imread(str(path), cv2.IMREAD_COLOR)[..., ::-1].copy()
+    x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0
+    x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+    mean, std = torch.tensor(IMAGENET_MEAN), torch.tensor(IMAGENET_STD)
+    return (x - mean.view(1, 3, 1, 1)) / std.view(1, 3, 1, 1)
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
+    root = tmp_path_factory.mktemp("images")
+    for dst, src in SOURCES.items():
+        (root / dst).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(data_dir / src, root / dst)
+    return root
+
+
+@pytest.fixture(scope="module")
+def info(fill_rule_weights: Path) -> WeightsInfo:
+    return resolve_weights(fill_rule_weights)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, images, fill_rule_model, info) -> Path:
+    """An uninterrupted in-process run over ``images`` (batch 2, no workers)."""
+    out = tmp_path_factory.mktemp("ref") / "ref.h5"
+    conf = get_conf(CONF)
+    conf.update(batch_size=2, num_workers=0)
+    report = run(conf, images, out, model=fill_rule_model, weights_info=info)
+    assert sorted(report.extracted) == sorted(SOURCES) and not report.failed
+    return out
+
+
+def _cli(*args: str, env: dict | None = None) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "megaloc_sfm.cli.extract", *args],
+        cwd=ROOT,
+        env={**os.environ, **(env or {})},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def test_hloc_layout_and_values(reference: Path, images: Path, fill_rule_model, info) -> None:
+    names = hloc_names(reference)
+    assert names == sorted(SOURCES)  # "a/sacre.jpg" is the nested group a -> sacre.jpg
+    with h5py.File(reference, "r") as fd:
+        assert isinstance(fd["a"], h5py.Group) and "sacre.jpg" in fd["a"]
+        for n in names:
+            assert fd[n]["global_descriptor"].shape == (8448,)
+            assert fd[n]["global_descriptor"].dtype == np.float32
+            w, h = Image.open(images / n).size
+            np.testing.assert_array_equal(fd[n]["image_size"][()], [w, h])
+    desc = hloc_descriptors(reference, names)
+    prep = get_conf(CONF)["preprocessing"]
+    with torch.inference_mode():
+        for n, d in zip(names, desc, strict=True):
+            w, h = Image.open(images / n).size
+            size = target_size(h, w, prep)
+            assert size[0] % 14 == 0 and size[1] % 14 == 0 and max(size) <= 224
+            expected = fill_rule_model(independent_input(images / n, size))[0].numpy()
+            np.testing.assert_allclose(d, expected, atol=1e-5)
+    assert np.allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+    # corridor 160x120 is not enlarged, only rounded to multiples of 14
+    assert target_size(120, 160, prep) == (126, 154)
+    assert target_size(1063, 780, prep) == (224, 168)
+    attrs = read_attrs(reference)
+    assert attrs["weights_sha256"] == info.sha256 and attrs["weights"] == str(info.path)
+    assert attrs["model"] == "megaloc" and attrs["precision"] == "fp32"
+    assert '"resize_max": 224' in attrs["preprocessing"]
+    assert not journal_dir(reference).exists()
+
+
+def test_grayscale_rgba_16bit_and_square_batches(
+    tmp_path: Path, data_dir: Path, fill_rule_model, info
+) -> None:
+    rgb = cv2.imread(str(data_dir / SOURCES["lund.jpg"]))[..., ::-1]
+    gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+    d = tmp_path / "img"
+    d.mkdir()
+    Image.fromarray(rgb).save(d / "rgb.png")
+    Image.fromarray(np.dstack([rgb, np.full(gray.shape, 90, np.uint8)])).save(d / "rgba.png")
+    Image.fromarray(gray).save(d / "gray.png")
+    Image.fromarray(np.repeat(gray[..., None], 3, 2)).save(d / "gray3.png")
+    cv2.imwrite(str(d / "gray16.png"), gray.astype(np.uint16) * 257)
+    conf = get_conf("megaloc-168")  # square: stacked batches of 3, with a worker
+    conf.update(batch_size=3, num_workers=1)
+    out = tmp_path / "f.h5"
+    run(conf, d, out, model=fill_rule_model, weights_info=info)
+    names, desc = read_descriptors(out)
+    v = dict(zip(names, desc, strict=True))
+    np.testing.assert_allclose(v["rgba.png"], v["rgb.png"], atol=1e-5)
+    np.testing.assert_allclose(v["gray.png"], v["gray3.png"], atol=1e-5)
+    np.testing.assert_allclose(v["gray16.png"], v["gray3.png"], atol=1e-5)
+    assert float(v["gray.png"] @ v["rgb.png"]) < 0.99999  # colour matters: a real difference
+    with torch.inference_mode():
+        expected = fill_rule_model(independent_input(d / "rgb.png", (168, 168)))[0].numpy()
+    np.testing.assert_allclose(v["rgb.png"], expected, atol=1e-5)
+
+
+def test_whitespace_refused_before_any_work(tmp_path: Path, data_dir: Path, capsys) -> None:
+    d = tmp_path / "img"
+    (d / "my dir").mkdir(parents=True)
+    for n in ("ok.jpg", "my dir/x.jpg", "two words.jpg"):
+        shutil.copy(data_dir / SOURCES["lund.jpg"], d / n)
+    out = tmp_path / "f.h5"
+    # a missing checkpoint would fail with status 2: status 1 shows nothing was loaded
+    rc = cli_main(["--images", str(d), "--output", str(out), "--weights", str(tmp_path / "no")])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "'my dir/x.jpg'" in err and "'two words.jpg'" in err and "ok.jpg" not in err
+    assert not out.exists() and not journal_dir(out).exists()
+
+
+def test_corrupt_files_skipped_and_reported(
+    tmp_path: Path, data_dir: Path, fill_rule_weights: Path, capsys
+) -> None:
+    d = tmp_path / "img"
+    d.mkdir()
+    shutil.copy(data_dir / SOURCES["b/c/corridor.jpg"], d / "good.jpg")
+    (d / "text.jpg").write_text("this is not a JPEG\n")
+    data = (data_dir / SOURCES["lund.jpg"]).read_bytes()
+    (d / "truncated.jpg").write_bytes(data[: len(data) // 2])
+    out = tmp_path / "f.h5"
+    args = ["--images", str(d), "--output", str(out), "--weights", str(fill_rule_weights)]
+    args += ["--conf", CONF, "--num-workers", "1"]
+    assert cli_main(args) == 1
+    text = capsys.readouterr().out
+    assert "2 image(s) failed" in text and "text.jpg" in text and "truncated.jpg" in text
+    assert list_names(out) == ["good.jpg"]
+    # a rerun skips what is done and still reports the failures
+    assert cli_main(args) == 1
+    text = capsys.readouterr().out
+    assert "text.jpg" in text and "good.jpg" not in text.split("failed")[1]
+    assert list_names(out) == ["good.jpg"]
+
+
+def test_kill_and_resume(tmp_path: Path, images: Path, reference: Path, fill_rule_weights) -> None:
+    out = tmp_path / "killed.h5"
+    args = ["--images", str(images), "--output", str(out), "--weights", str(fill_rule_weights)]
+    args += ["--conf", CONF, "--batch-size", "1", "--fold-every", "1", "--num-workers", "1"]
+    proc = _cli(*args)
+    journal = journal_dir(out)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if any(journal.glob("batch-*.npz")) or (out.exists() and list_names(out)):
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, proc.stdout.read()
+    done = list_names(out) if out.exists() else []  # the file left behind is readable
+    assert set(done) < set(SOURCES)
+    resumed = _cli(*args)
+    log = resumed.communicate(timeout=300)[0]
+    assert resumed.returncode == 0, log
+    names, desc = read_descriptors(out)
+    ref_names, ref = read_descriptors(reference)
+    assert names == ref_names
+    np.testing.assert_allclose(desc, ref, atol=1e-5)
+    assert not journal.exists()
+    assert "already there" in log
+
+
+def test_mismatched_settings_refused(
+    tmp_path: Path, images: Path, reference: Path, fill_rule_model, info
+) -> None:
+    out = tmp_path / "f.h5"
+    shutil.copy(reference, out)
+    before = out.read_bytes()
+    with pytest.raises(IncompatibleFileError) as err:
+        run("megaloc-168", images, out, model=fill_rule_model, weights_info=info)
+    msg = str(err.value)
+    assert str(out) in msg and "preprocessing.resize" in msg and "--overwrite" in msg
+    other = WeightsInfo(info.path, "argument", "/elsewhere/other.safetensors", sha256="ab" * 32)
+    with pytest.raises(IncompatibleFileError, match="weights: sha256") as err:
+        run(CONF, images, out, model=fill_rule_model, weights_info=other)
+    assert "/elsewhere/other.safetensors" in str(err.value)
+    assert out.read_bytes() == before  # nothing lost or changed
+    assert not journal_dir(out).exists()
+    # the same weights found another way (same sha256) are accepted
+    same = WeightsInfo(info.path, "env", "copy", sha256=info.sha256)
+    report = run(CONF, images, out, model=fill_rule_model, weights_info=same)
+    assert not report.extracted and len(report.skipped) == len(SOURCES)
+    # --overwrite starts anew with the new settings
+    conf = get_conf("megaloc-168")
+    conf.update(as_half=True, num_workers=0)
+    report = run(
+        conf,
+        images,
+        out,
+        image_list=["b/c/corridor.jpg"],
+        model=fill_rule_model,
+        weights_info=other,
+        overwrite=True,
+    )
+    assert list_names(out) == ["b/c/corridor.jpg"] == report.extracted
+    with h5py.File(out, "r") as fd:
+        assert fd["b/c/corridor.jpg/global_descriptor"].dtype == np.float16
+    assert read_attrs(out)["weights_sha256"] == "ab" * 32
+    assert read_attrs(out)["dtype"] == "float16"
+    # --as-half stores the float32 descriptor rounded
+    with torch.inference_mode():
+        exp = fill_rule_model(independent_input(images / "b/c/corridor.jpg", (168, 168)))[0]
+    np.testing.assert_allclose(read_descriptors(out)[1][0], exp.numpy(), atol=1e-3)
+
+
+def test_precision(tmp_path: Path, images: Path, reference: Path, fill_rule_model, info) -> None:
+    conf = get_conf(CONF)
+    conf.update(precision="fp16", num_workers=0)
+    with pytest.raises(ExtractError, match="fp16 needs a CUDA device"):
+        run(conf, images, tmp_path / "x.h5", model=fill_rule_model, weights_info=info)
+    assert not (tmp_path / "x.h5").exists()
+    conf["precision"] = "bf16"
+    out = tmp_path / "bf16.h5"
+    run(conf, images, out, image_list=["lund.jpg"], model=fill_rule_model, weights_info=info)
+    d = read_descriptors(out)[1][0]
+    r = read_descriptors(reference, ["lund.jpg"])[1][0]
+    assert abs(np.linalg.norm(d) - 1.0) < 1e-5
+    assert float(d @ r) > 0.98 and not np.allclose(d, r, atol=1e-5)
+    assert read_attrs(out)["precision"] == "bf16"
+
+
+# --- the crash-safe writer, killed for real at random moments (no model: fast) ----------------
+
+WRITER_SCRIPT = """
+import sys, numpy as np
+from pathlib import Path
+from megaloc_sfm.extract_io import DescriptorWriter
+
+DIM = 2048
+out, n = Path(sys.argv[1]), int(sys.argv[2])
+names = [f"d{i // 10}/img{i:03d}.jpg" for i in range(n)]
+writer = DescriptorWriter(out, {"model": "megaloc", "preprocessing": "{}"}, fold_every=3)
+done = writer.open()
+print("opened", flush=True)
+todo = [x for x in names if x not in done]
+for s in range(0, len(todo), 2):
+    batch = todo[s : s + 2]
+    desc = np.stack([np.random.default_rng(names.index(x)).standard_normal(DIM) for x in batch])
+    writer.add(batch, desc.astype(np.float32), np.array([[names.index(x), 1] for x in batch]))
+writer.close()
+print("finished")
+"""
+
+
+def _expected(name: str) -> np.ndarray:
+    i = int(name.rsplit("img", 1)[1][:3])
+    return np.random.default_rng(i).standard_normal(2048).astype(np.float32)
+
+
+def _check_consistent(out: Path) -> list[str]:
+    if not out.exists():
+        return []
+    names, desc = read_descriptors(out)  # a readable file, whole descriptors only
+    for n, d in zip(names, desc, strict=True):
+        np.testing.assert_array_equal(d, _expected(n))
+    return names
+
+
+def test_writer_survives_sigkill_at_random_moments(tmp_path: Path) -> None:
+    script = tmp_path / "writer.py"
+    script.write_text(WRITER_SCRIPT)
+    out, n = tmp_path / "w.h5", 400
+    rng = np.random.default_rng(0)
+    kills = 0
+    for _ in range(6):
+        proc = subprocess.Popen(
+            [sys.executable, str(script), str(out), str(n)],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert proc.stdout.readline().startswith("opened")
+        time.sleep(float(rng.uniform(0.0, 0.3)))
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait()
+        _check_consistent(out)
+    assert kills >= 3  # most runs were interrupted
+    done = subprocess.run(
+        [sys.executable, str(script), str(out), str(n)], cwd=ROOT, capture_output=True, text=True
+    )
+    assert done.returncode == 0 and "finished" in done.stdout, done.stderr
+    names = _check_consistent(out)
+    assert len(names) == n and not journal_dir(out).exists()
+    with h5py.File(out, "r") as fd:
+        assert fd["d3/img031.jpg/image_size"][()].tolist() == [31, 1]
+
+
+def test_writer_interrupted_inside_a_fold(tmp_path: Path, monkeypatch) -> None:
+    from megaloc_sfm import extract_io
+    from megaloc_sfm.extract_io import DescriptorWriter
+
+    out = tmp_path / "w.h5"
+    attrs = {"model": "megaloc", "preprocessing": "{}"}
+    w = DescriptorWriter(out, attrs, fold_every=10**6)
+    assert w.open() == set()
+    names = [f"d0/img{i:03d}.jpg" for i in range(4)]
+    w.add(names[:2], np.stack([_expected(x) for x in names[:2]]), np.zeros((2, 2)))
+    w.fold()
+    w.add(names[2:], np.stack([_expected(x) for x in names[2:]]), np.zeros((2, 2)))
+    real_replace = os.replace
+
+    def dying_replace(src, dst):  # the process "dies" just before the rename of the fold
+        if str(src).endswith("fold.h5.tmp"):
+            raise KeyboardInterrupt
+        real_replace(src, dst)
+
+    monkeypatch.setattr(extract_io.os, "replace", dying_replace)
+    with pytest.raises(KeyboardInterrupt):
+        w.fold()
+    w._release_lock()
+    monkeypatch.setattr(extract_io.os, "replace", real_replace)
+    assert _check_consistent(out) == names[:2]  # the old file, intact
+    assert (journal_dir(out) / "fold.h5.tmp").exists()
+    # also: a torn journal temp file, and journals left after a fold that was renamed
+    (journal_dir(out) / "batch-00000099.npz.tmp").write_bytes(b"torn")
+    kept = {p.name: p.read_bytes() for p in journal_dir(out).glob("batch-*.npz")}
+    w2 = DescriptorWriter(out, attrs)
+    assert w2.open() == set(names)
+    for name, data in kept.items():  # journals already folded, as after a kill before unlink
+        (journal_dir(out) / name).write_bytes(data)
+    w2.close()
+    w3 = DescriptorWriter(out, attrs)
+    assert w3.open() == set(names)
+    w3.close()
+    assert _check_consistent(out) == names and not journal_dir(out).exists()
+
+
+def test_second_writer_is_refused(tmp_path: Path) -> None:
+    from megaloc_sfm.extract_io import DescriptorWriter, FileBusyError
+
+    out = tmp_path / "w.h5"
+    w = DescriptorWriter(out, {"model": "megaloc"})
+    w.open()
+    with pytest.raises(FileBusyError, match="another process"):
+        DescriptorWriter(out, {"model": "megaloc"}).open()
+    w.close()
+    assert journal_dir(out).exists() is False
+
+
+def test_writer_refuses_a_file_that_is_not_hdf5(tmp_path: Path) -> None:
+    from megaloc_sfm.extract_io import DescriptorWriter
+    from megaloc_sfm.io.h5 import DescriptorFileError
+
+    out = tmp_path / "notes.h5"
+    out.write_text("my notes\n")
+    with pytest.raises(DescriptorFileError, match=r"not a readable HDF5 file.*--overwrite"):
+        DescriptorWriter(out, {"model": "megaloc"}).open()
+    assert out.read_text() == "my notes\n" and not journal_dir(out).exists()

@@ -1,0 +1,156 @@
+"""Sharded extraction (torchrun's RANK/WORLD_SIZE, on the CPU) and megaloc-merge."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from megaloc_sfm.cli.merge import main as merge_cli
+from megaloc_sfm.extract import get_conf, run
+from megaloc_sfm.extract_io import IncompatibleFileError, journal_dir, shard_path
+from megaloc_sfm.io.h5 import list_names, read_attrs, read_descriptors
+from megaloc_sfm.merge import MergeError, find_shards
+from megaloc_sfm.merge import main as merge
+from megaloc_sfm.weights import resolve_weights
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = "megaloc-max224"
+SOURCES = {
+    "lund/01.jpg": "lund/images/01.jpg",
+    "lund/02.jpg": "lund/images/02.jpg",
+    "q.jpg": "corridor/query/0000000.jpg",
+    "sacre.jpg": "sacre_coeur/10265353_3838484249.jpg",
+    "z.jpg": "corridor/ref/0000000.jpg",
+}
+
+
+@pytest.fixture(scope="module")
+def sharded(tmp_path_factory, data_dir: Path, fill_rule_weights: Path, fill_rule_model):
+    """Two CPU processes with RANK=0/1, WORLD_SIZE=2, plus an in-process reference run."""
+    tmp = tmp_path_factory.mktemp("shards")
+    images = tmp / "images"
+    for dst, src in SOURCES.items():
+        (images / dst).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(data_dir / src, images / dst)
+    out = tmp / "feats.h5"
+    procs = []
+    for rank in range(2):
+        env = {**os.environ, "RANK": str(rank), "WORLD_SIZE": "2", "LOCAL_RANK": str(rank)}
+        env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        cmd = [sys.executable, "-m", "megaloc_sfm.cli.extract", "--images", str(images)]
+        cmd += ["--output", str(out), "--weights", str(fill_rule_weights), "--conf", CONF]
+        cmd += ["--num-workers", "0", "--device", "auto"]
+        procs.append(subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True))
+    info = resolve_weights(fill_rule_weights)
+    ref = tmp / "ref.h5"
+    conf = get_conf(CONF)
+    conf["num_workers"] = 0
+    run(conf, images, ref, model=fill_rule_model, weights_info=info, shard=(0, 1))
+    for p in procs:
+        log = p.communicate(timeout=600)[0]
+        assert p.returncode == 0, log
+    return images, out, ref, info
+
+
+def test_shards_partition_the_sorted_names(sharded) -> None:
+    _, out, ref, _ = sharded
+    names = sorted(SOURCES)
+    assert not out.exists()
+    for rank in range(2):
+        shard = out.with_name(f"feats.rank{rank}-of-2.h5")
+        assert shard == shard_path(out, rank, 2) and shard.is_file()
+        assert list_names(shard) == names[rank::2]
+        assert read_attrs(shard)["shard"] == f"{rank}/2"
+        got_names, got = read_descriptors(shard)
+        np.testing.assert_allclose(got, read_descriptors(ref, got_names)[1], atol=1e-5)
+
+
+def test_merge_cli_joins_the_shards(sharded, tmp_path: Path, capsys) -> None:
+    _, out, ref, _ = sharded
+    merged = tmp_path / "feats.h5"
+    for rank in range(2):
+        shutil.copy(shard_path(out, rank, 2), shard_path(merged, rank, 2))
+    assert merge_cli(["--output", str(merged)]) == 0  # finds feats.rank*-of-2.h5 itself
+    assert "5 descriptors from 2 file(s)" in capsys.readouterr().out
+    names, desc = read_descriptors(merged)
+    ref_names, ref_desc = read_descriptors(ref)
+    assert names == ref_names
+    np.testing.assert_allclose(desc, ref_desc, atol=1e-5)
+    attrs, shard_attrs = read_attrs(merged), read_attrs(shard_path(out, 0, 2))
+    assert "shard" not in attrs
+    for key in ("weights_sha256", "preprocessing", "model", "precision"):
+        assert attrs[key] == shard_attrs[key]
+    with h5py.File(merged, "r") as fd:
+        assert fd["lund/01.jpg/image_size"][()].tolist() == [1024, 768]
+    # merging again (explicit inputs) is idempotent: same names, same values
+    merge(None, [shard_path(merged, 1, 2)], merged)
+    assert read_descriptors(merged)[0] == names
+
+
+def test_rank_skips_names_of_the_merged_file(sharded, tmp_path: Path, fill_rule_model) -> None:
+    images, out, _, info = sharded
+    merged = tmp_path / "feats.h5"
+    merge(None, [shard_path(out, 0, 2), shard_path(out, 1, 2)], merged)
+    report = run(CONF, images, merged, model=fill_rule_model, weights_info=info, shard=(1, 2))
+    assert report.extracted == [] and report.skipped == sorted(SOURCES)[1::2]
+    assert report.output == shard_path(merged, 1, 2)
+
+
+def test_merge_refusals(sharded, tmp_path: Path) -> None:
+    _, out, _, _ = sharded
+    s0, s1 = tmp_path / "s0.h5", tmp_path / "s1.h5"
+    shutil.copy(shard_path(out, 0, 2), s0)
+    shutil.copy(shard_path(out, 1, 2), s1)
+    target = tmp_path / "m.h5"
+
+    # other preprocessing
+    bad = tmp_path / "bad.h5"
+    shutil.copy(s1, bad)
+    with h5py.File(bad, "a") as fd:
+        prep = json.loads(fd.attrs["preprocessing"])
+        prep["resize_max"] = 512
+        fd.attrs["preprocessing"] = json.dumps(prep)
+    with pytest.raises(IncompatibleFileError, match=r"preprocessing\.resize_max") as err:
+        merge(None, [s0, bad], target)
+    assert str(bad) in str(err.value) and not target.exists()
+
+    # other weights
+    shutil.copy(s1, bad)
+    with h5py.File(bad, "a") as fd:
+        fd.attrs["weights_sha256"] = "0" * 64
+    with pytest.raises(IncompatibleFileError, match="weights"):
+        merge(None, [s0, bad], target)
+
+    # a duplicate name with another descriptor; the same descriptor is accepted
+    dup = tmp_path / "dup.h5"
+    shutil.copy(s1, dup)
+    name = list_names(s0)[0]
+    with h5py.File(s0, "r") as src, h5py.File(dup, "a") as fd:
+        src.copy(src[name], fd, name=name)
+    merge(None, [s0, dup], target)
+    assert list_names(target) == sorted(SOURCES)
+    target.unlink()
+    with h5py.File(dup, "a") as fd:
+        fd[name]["global_descriptor"][0] += 0.01
+    with pytest.raises(MergeError, match=f"'{name}' is in"):
+        merge(None, [s0, dup], target)
+    assert not target.exists() and not target.with_name("m.h5.merge.tmp").exists()
+
+    # an unfinished shard, an incomplete shard set, a missing file
+    journal_dir(s1).mkdir()
+    with pytest.raises(MergeError, match="unfinished run"):
+        merge(None, [s0, s1], target)
+    journal_dir(s1).rmdir()
+    shutil.copy(s0, shard_path(target, 0, 3))
+    shutil.copy(s1, shard_path(target, 2, 3))
+    with pytest.raises(MergeError, match=r"rank\(s\) 1 of 3 missing"):
+        find_shards(target)
+    assert merge_cli(["--output", str(target), str(tmp_path / "none.h5")]) == 1
