@@ -1,0 +1,118 @@
+"""megaloc-eval: recall@1/5/10/20 of MegaLoc on a place-recognition set."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+from .common import add_common_args, run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="megaloc-eval",
+        description="Evaluate MegaLoc retrieval: recall@N of queries against a database. "
+        "Ground truth, in order: --ground-truth FILE, UTM coordinates in the file names "
+        "(@east@north@zone@letter@lat@lon@...@.jpg), GPS in EXIF.",
+    )
+    p.add_argument("--database", required=True, type=Path, help="folder of database images")
+    p.add_argument("--queries", required=True, type=Path, help="folder of query images")
+    p.add_argument(
+        "--ground-truth",
+        type=Path,
+        default=None,
+        help="text file, one line per query: 'query_name positive_db_name ...' (# comments)",
+    )
+    p.add_argument(
+        "--positive-dist",
+        type=float,
+        default=25.0,
+        help="metres within which a database image is a positive (UTM names, EXIF GPS); default 25",
+    )
+    p.add_argument("--output", type=Path, default=None, help="write the results as JSON here")
+    p.add_argument(
+        "--conf", default="megaloc", help="extraction preset of megaloc-extract (default megaloc)"
+    )
+    p.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help="where descriptors are cached and reused (default: megaloc_eval_cache/ beside "
+        "--output, else in the current folder)",
+    )
+    p.add_argument("--device", default=None, help="torch device for the model (default: auto)")
+    p.add_argument("--num-workers", type=int, default=None, help="image-loading workers")
+    p.add_argument(
+        "--save-predictions",
+        type=int,
+        default=0,
+        metavar="N",
+        help="write a picture of the top-k retrieved images for the first N queries, and "
+        "predictions.tsv for every query",
+    )
+    p.add_argument(
+        "--failures", action="store_true", help="with --save-predictions: only queries wrong at R@1"
+    )
+    p.add_argument("--predictions-k", type=int, default=5, help="retrieved images per picture")
+    p.add_argument(
+        "--predictions-dir",
+        type=Path,
+        default=None,
+        help="folder of the pictures (default: predictions/ beside --output, else ./predictions)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    add_common_args(p, weights=True)
+    return p
+
+
+def _body(args: argparse.Namespace) -> int:
+    from ..evaluate import EvaluationError, evaluate, format_recall_table
+    from ..evaluate import main as eval_main
+
+    base = args.output.parent if args.output is not None else Path(".")
+    overrides = {}
+    if args.device is not None:
+        overrides["device"] = args.device
+    if args.num_workers is not None:
+        overrides["num_workers"] = args.num_workers
+    if args.save_predictions < 0 or args.predictions_k < 1:
+        raise EvaluationError("--save-predictions must be >= 0 and --predictions-k >= 1")
+    conf = {
+        "extract": args.conf,
+        "extract_overrides": overrides,
+        "positive_dist": args.positive_dist,
+        "predictions": {
+            "num": args.save_predictions,
+            "failures_only": args.failures,
+            "k": args.predictions_k,
+        },
+    }
+    kwargs = {
+        "ground_truth": args.ground_truth,
+        "cache_dir": args.cache_dir or base / "megaloc_eval_cache",
+        "weights": args.weights,
+        "predictions_dir": args.predictions_dir or base / "predictions",
+    }
+    if args.output is not None:
+        path = eval_main(
+            conf, args.database, args.queries, args.output, overwrite=args.overwrite, **kwargs
+        )
+        result = json.loads(path.read_text())
+    else:
+        result = evaluate(conf, args.database, args.queries, overwrite=args.overwrite, **kwargs)
+    print(format_recall_table(result))
+    if result.get("predictions"):
+        pred = result["predictions"]
+        print(f"{pred['pictures']} picture(s) and predictions.tsv in {pred['dir']}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``megaloc-eval``."""
+    return run(build_parser(), _body, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,138 @@
+"""megaloc-viz: pictures of retrieval results, pair graphs and reconstructions (PNG)."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+from ..errors import UserError
+from .common import add_common_args, run
+
+
+class VizError(UserError, ValueError):
+    """Inputs of megaloc-viz that do not fit together."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="megaloc-viz",
+        description="Draw retrieval rows (query + top-k), the pair matrix of a pairs file, or a "
+        "top-down view of a reconstruction.",
+    )
+    sub = p.add_subparsers(dest="what", required=True)
+
+    rows = sub.add_parser("rows", help="query + top-k retrieved images, one PNG per query")
+    rows.add_argument("--images", required=True, type=Path, help="image folder")
+    rows.add_argument(
+        "--descriptors",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="descriptor h5 file(s): retrieve among them and print scores",
+    )
+    rows.add_argument(
+        "--pairs",
+        type=Path,
+        default=None,
+        help="pairs file: show each query's partners (ranked by --descriptors when given)",
+    )
+    rows.add_argument("--output", required=True, type=Path, help="output folder")
+    rows.add_argument("--num-queries", type=int, default=8, help="queries drawn (evenly sampled)")
+    rows.add_argument("--k", type=int, default=5, help="retrieved images per row")
+    rows.add_argument("--tile-height", type=int, default=200, help="image height in pixels")
+
+    mat = sub.add_parser("matrix", help="adjacency matrix of a pairs file, sorted by name")
+    mat.add_argument("--pairs", required=True, type=Path)
+    mat.add_argument("--output", required=True, type=Path, help="PNG file")
+
+    rec = sub.add_parser("reconstruction", help="top-down plot of a COLMAP model")
+    rec.add_argument("--model", required=True, type=Path, help="COLMAP model folder")
+    rec.add_argument("--output", required=True, type=Path, help="PNG file")
+
+    for s in (rows, mat, rec):
+        s.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+        add_common_args(s, weights=False)
+    return p
+
+
+def _free(path: Path, overwrite: bool) -> None:
+    if path.exists() and not overwrite and (path.is_file() or any(path.iterdir())):
+        raise VizError(f"{path} already exists; pass --overwrite to replace it")
+
+
+def _rows_from_descriptors(args: argparse.Namespace) -> list[Path]:
+    import numpy as np
+    import torch
+
+    from ..io.h5 import read_descriptors
+    from ..retrieval import topk
+    from ..viz import save_retrieval_rows
+
+    names, desc = read_descriptors(args.descriptors)
+    if len(names) < 2:
+        raise VizError("the descriptor file(s) hold fewer than 2 images; nothing to retrieve")
+    n = len(names)
+    pick = np.linspace(0, n - 1, min(args.num_queries, n)).round().astype(int)
+    pick = sorted(set(pick.tolist()))
+    q = torch.from_numpy(desc[pick])
+    scores, idx = topk(q, torch.from_numpy(desc), min(args.k, n - 1), exclude=torch.tensor(pick))
+    full_idx = np.full((n, idx.shape[1]), -1, np.int64)
+    full_sc = np.zeros((n, idx.shape[1]), np.float32)
+    full_idx[pick], full_sc[pick] = idx.numpy(), scores.numpy()
+    return save_retrieval_rows(
+        args.images,
+        names,
+        args.images,
+        names,
+        full_idx,
+        full_sc,
+        args.output,
+        select=pick,
+        k=args.k,
+        tile_height=args.tile_height,
+    )
+
+
+def _body(args: argparse.Namespace) -> int:
+    from .. import viz
+
+    _free(args.output, args.overwrite)
+    if args.what == "rows":
+        if args.pairs is not None:
+            written = viz.visualize_pairs(
+                args.pairs,
+                args.images,
+                args.output,
+                descriptors=args.descriptors,
+                num_queries=args.num_queries,
+                k=args.k,
+                tile_height=args.tile_height,
+            )
+        elif args.descriptors is not None:
+            written = _rows_from_descriptors(args)
+        else:
+            raise VizError("megaloc-viz rows needs --descriptors and/or --pairs")
+        print(f"wrote {len(written)} picture(s) to {args.output}")
+    elif args.what == "matrix":
+        print(f"wrote {viz.plot_pair_matrix(args.pairs, args.output)}")
+    else:
+        if not args.model.is_dir():
+            raise VizError(f"reconstruction folder not found: {args.model}")
+        try:
+            import pycolmap
+
+            rec = pycolmap.Reconstruction(str(args.model))
+        except Exception as err:  # pycolmap raises plain exceptions on bad models
+            raise VizError(f"cannot read the COLMAP model in {args.model}: {err}") from err
+        print(f"wrote {viz.plot_reconstruction_topdown(rec, args.output)}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``megaloc-viz``."""
+    return run(build_parser(), _body, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,375 @@
+"""Place-recognition evaluation: recall@N of MegaLoc on a database / queries set.
+
+A query counts at N when any of its first N retrieved database images is a
+positive (see :mod:`megaloc_sfm.ground_truth` for where positives come from).
+Queries without any positive are reported and left out, as the VPR benchmarks
+do. Descriptors are extracted into HDF5 files of a cache folder, named after
+the image folder, the preset and the weights, and reused by later runs.
+
+The recall maths (:func:`recall_at_n`) is pure; :func:`evaluate` does the
+I/O and :func:`main` also writes the JSON report.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import merge_conf
+from .errors import UserError
+
+logger = logging.getLogger(__name__)
+
+default_conf: dict[str, Any] = {
+    "extract": "megaloc",  # a preset name of megaloc_sfm.extract.confs
+    "extract_overrides": {},  # merged into the preset (e.g. device, num_workers)
+    "positive_dist": 25.0,  # metres, for UTM names and EXIF GPS
+    "recall_at": [1, 5, 10, 20],
+    "predictions": {"num": 0, "failures_only": False, "k": 5, "tile_height": 240},
+}
+
+
+class EvaluationError(UserError, ValueError):
+    """An evaluation that cannot run as asked (no positives, outputs in the way)."""
+
+
+# ----------------------------------------------------------------------------- recall maths
+
+
+def first_positive_rank(ranked: np.ndarray, positives: Sequence[np.ndarray]) -> np.ndarray:
+    """0-based rank of the first positive in each query's ranking, or -1 if none.
+
+    Args:
+        ranked: int ``[Nq, K]`` database indices, best first (-1 = no entry).
+        positives: ``Nq`` arrays of positive database indices.
+    Returns:
+        int64 ``[Nq]``.
+    """
+    ranked = np.asarray(ranked)
+    if len(positives) != len(ranked):
+        raise ValueError(f"{len(ranked)} rankings but {len(positives)} positive lists")
+    out = np.full(len(ranked), -1, np.int64)
+    for i, (row, pos) in enumerate(zip(ranked, positives, strict=True)):
+        hit = np.flatnonzero(np.isin(row, np.asarray(pos)) & (row >= 0))
+        if hit.size:
+            out[i] = hit[0]
+    return out
+
+
+def recall_at_n(
+    ranked: np.ndarray, positives: Sequence[np.ndarray], ns: Sequence[int] = (1, 5, 10, 20)
+) -> dict[int, float]:
+    """Recall@N in percent over the queries given (all must have a positive).
+
+    Args:
+        ranked: int ``[Nq, K]`` database indices, best first. With K < N
+            (a small database) recall@N uses all K.
+        positives: ``Nq`` non-empty arrays of positive database indices.
+        ns: the N values.
+    Returns:
+        ``{N: percent}``.
+    """
+    if any(len(p) == 0 for p in positives):
+        raise ValueError("recall_at_n: every query must have a positive; leave the others out")
+    if len(positives) == 0:
+        raise ValueError("recall_at_n: no query to evaluate")
+    first = first_positive_rank(ranked, positives)
+    return {int(n): float(100.0 * np.mean((first >= 0) & (first < n))) for n in ns}
+
+
+def format_recall_table(result: Mapping[str, Any]) -> str:
+    """The terminal table of a result dict (as returned by :func:`evaluate`)."""
+    recall = result["recall"]
+    keys = list(recall)
+    head = "  ".join(f"{'R@' + str(k):>7}" for k in keys)
+    vals = "  ".join(f"{recall[k]:7.2f}" for k in keys)
+    lines = [
+        f"recall on {result['num_evaluated']} queries, {result['num_database']} database images"
+        f" (ground truth: {result['ground_truth']})",
+        head,
+        vals,
+    ]
+    if result["num_without_positive"]:
+        names = result.get("queries_without_positive") or []
+        shown = ", ".join(names[:5]) + (" ..." if len(names) > 5 else "")
+        lines.append(
+            f"{result['num_without_positive']} query image(s) have no positive and were left "
+            f"out: {shown}"
+        )
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- descriptors
+
+
+def _weights_key(weights: str | Path | None) -> str:
+    if weights is None:
+        return "default:" + os.environ.get("MEGALOC_WEIGHTS", "")
+    p = Path(weights)
+    try:
+        st = p.stat()
+        return f"{p.resolve()}:{st.st_size}:{int(st.st_mtime)}"
+    except OSError:
+        return str(p)
+
+
+def _model_key(model: Any) -> str:
+    info = getattr(model, "weights_info", None)
+    if info is not None and (info.sha256 or info.description):
+        return f"model:{info.sha256 or info.description}"
+    return f"model-object:{id(model)}"  # unidentified weights: never reused by another process
+
+
+def cache_path(cache_dir: Path, image_dir: Path, preset: str, weights_key: str) -> Path:
+    """``cache_dir/<folder>-<preset>-<hash>.h5``; the hash covers the folder and the weights."""
+    key = f"{Path(image_dir).resolve()}|{preset}|{weights_key}"
+    digest = hashlib.sha1(key.encode()).hexdigest()[:10]
+    stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in Path(image_dir).resolve().name)
+    return cache_dir / f"{stem or 'images'}-{preset}-{digest}.h5"
+
+
+def _cached_names(path: Path) -> set[str]:
+    from .io.h5 import list_names
+
+    if not path.is_file():
+        return set()
+    try:
+        return set(list_names(path))
+    except UserError:
+        return set()
+
+
+def describe(
+    conf: Mapping[str, Any],
+    sets: Sequence[tuple[Path, list[str]]],
+    cache_dir: Path,
+    *,
+    weights: str | Path | None = None,
+    model: Any = None,
+) -> list[tuple[list[str], np.ndarray]]:
+    """Descriptors of each ``(image_dir, names)`` set, extracted once into ``cache_dir``.
+
+    Images whose extraction fails are dropped with a warning. The model is
+    loaded only when some descriptor is missing from the cache.
+
+    Returns:
+        per set ``(names_kept, float32 [N, D])``.
+    """
+    from . import extract
+    from .io.h5 import read_descriptors
+
+    preset = str(conf["extract"])
+    ext_conf = merge_conf(extract.get_conf(preset), conf.get("extract_overrides") or {}, "extract")
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    weights_info = getattr(model, "weights_info", None)
+    weights_key = _weights_key(weights) if model is None else _model_key(model)
+    out = []
+    for image_dir, names in sets:
+        h5 = cache_path(cache_dir, image_dir, preset, weights_key)
+        missing = set(names) - _cached_names(h5)
+        failed: dict[str, str] = {}
+        if missing:
+            if model is None:
+                from .weights import load_megaloc
+
+                device = extract.pick_device(ext_conf["device"])
+                model, weights_info = load_megaloc(weights, device=device)
+            logger.info("extracting %d descriptors of %s into %s", len(missing), image_dir, h5)
+            report = extract.run(
+                ext_conf,
+                image_dir,
+                h5,
+                image_list=list(names),
+                model=model,
+                weights_info=weights_info,
+                shard=(0, 1),
+            )
+            failed = dict(report.failed)
+        else:
+            logger.info("reusing the %d cached descriptors of %s (%s)", len(names), image_dir, h5)
+        for name, why in failed.items():
+            logger.warning("left out %s: %s", name, why)
+        kept = [n for n in names if n not in failed]
+        out.append(read_descriptors(h5, kept))
+    return out
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def _output_free(path: Path, overwrite: bool, what: str) -> None:
+    if path.exists() and not overwrite and (path.is_file() or any(path.iterdir())):
+        raise EvaluationError(f"{what} {path} already exists; pass --overwrite to replace it")
+
+
+def write_predictions(
+    path: Path,
+    query_names: Sequence[str],
+    db_names: Sequence[str],
+    indices: np.ndarray,
+    scores: np.ndarray,
+    positives: Sequence[np.ndarray],
+) -> Path:
+    """Tab-separated ``query rank database score positive`` rows (positive: 1, 0, or - without
+    ground truth), one per query and rank, ranks from 1."""
+    lines = ["# query\trank\tdatabase\tscore\tpositive"]
+    for qi, q in enumerate(query_names):
+        pos = {int(p) for p in positives[qi]}
+        for r, (j, s) in enumerate(zip(indices[qi], scores[qi], strict=True), start=1):
+            if j < 0:
+                break
+            flag = "-" if not pos else str(int(int(j) in pos))
+            lines.append(f"{q}\t{r}\t{db_names[int(j)]}\t{float(s):.6f}\t{flag}")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def evaluate(
+    conf: Mapping[str, Any] | None,
+    database_dir: str | Path,
+    query_dir: str | Path,
+    *,
+    ground_truth: str | Path | None = None,
+    cache_dir: str | Path = "megaloc_eval_cache",
+    weights: str | Path | None = None,
+    model: Any = None,
+    predictions_dir: str | Path | None = None,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Extract (or reuse) descriptors, retrieve, and compute recall@N.
+
+    With ``conf["predictions"]["num"] > 0`` pictures of that many queries (the
+    first ones, or the first failures at recall@1 with ``failures_only``) and
+    ``predictions.tsv`` (every query) go to ``predictions_dir``.
+
+    Returns:
+        the result dict written by :func:`main` (``recall`` keyed by N as strings).
+    """
+    from .ground_truth import load_ground_truth
+    from .io.images import list_images
+    from .retrieval import topk
+
+    conf = merge_conf(default_conf, conf)
+    database_dir, query_dir = Path(database_dir), Path(query_dir)
+    ns = sorted({int(n) for n in conf["recall_at"]})
+    if not ns or ns[0] < 1:
+        raise EvaluationError(f"recall_at must list positive integers, got {conf['recall_at']}")
+    pconf = conf["predictions"]
+    if pconf["num"] > 0:
+        if predictions_dir is None:
+            raise EvaluationError("pictures asked for but no predictions folder given")
+        predictions_dir = Path(predictions_dir)
+        _output_free(predictions_dir, overwrite, "predictions folder")
+    db_names = list_images(database_dir)
+    q_names = list_images(query_dir)
+    dist = float(conf["positive_dist"])
+    # ground truth first: a bad file fails before any extraction
+    gt = load_ground_truth(query_dir, q_names, database_dir, db_names, ground_truth, dist)
+    (db_kept, db), (q_kept, q) = describe(
+        conf,
+        [(database_dir, db_names), (query_dir, q_names)],
+        Path(cache_dir),
+        weights=weights,
+        model=model,
+    )
+    if (db_kept, q_kept) != (db_names, q_names):  # unreadable images were left out
+        db_names, q_names = db_kept, q_kept
+        gt = load_ground_truth(query_dir, q_names, database_dir, db_names, ground_truth, dist)
+    for note in gt.notes:
+        logger.warning("ground truth: %s", note)
+    has_pos = np.array([len(p) > 0 for p in gt.positives], bool)
+    without = [n for n, ok in zip(q_names, has_pos, strict=True) if not ok]
+    if not has_pos.any():
+        raise EvaluationError(
+            f"no query has a positive among the {len(db_names)} database images "
+            f"(ground truth: {gt.source}, positive distance {conf['positive_dist']} m); "
+            "check --database, --queries and the ground truth"
+        )
+    if without:
+        logger.warning("%d query image(s) have no positive and are left out", len(without))
+    k = min(max(ns[-1], int(pconf["k"])), len(db_names))
+    import torch
+
+    scores, indices = topk(torch.from_numpy(q), torch.from_numpy(db), k)
+    scores, indices = scores.numpy(), indices.numpy()
+    sel = np.flatnonzero(has_pos)
+    recall = recall_at_n(indices[sel], [gt.positives[i] for i in sel], ns)
+    first = first_positive_rank(indices, gt.positives)
+    result: dict[str, Any] = {
+        "recall": {str(n): round(v, 4) for n, v in recall.items()},
+        "num_queries": len(q_names),
+        "num_evaluated": int(has_pos.sum()),
+        "num_without_positive": len(without),
+        "queries_without_positive": without,
+        "num_database": len(db_names),
+        "ground_truth": gt.source,
+        "settings": {
+            "database": str(database_dir),
+            "queries": str(query_dir),
+            "extract": conf["extract"],
+            "extract_overrides": dict(conf["extract_overrides"]),
+            "positive_dist": float(conf["positive_dist"]),
+            "recall_at": ns,
+            "weights": "(loaded model)" if model is not None else str(weights or "default"),
+            "cache_dir": str(cache_dir),
+        },
+    }
+    if pconf["num"] > 0:
+        from .viz import save_retrieval_rows
+
+        assert predictions_dir is not None
+        order = sel[first[sel] != 0] if pconf["failures_only"] else sel
+        chosen = order[: int(pconf["num"])].tolist()
+        predictions_dir.mkdir(parents=True, exist_ok=True)
+        write_predictions(
+            predictions_dir / "predictions.tsv", q_names, db_names, indices, scores, gt.positives
+        )
+        save_retrieval_rows(
+            query_dir,
+            q_names,
+            database_dir,
+            db_names,
+            indices,
+            scores,
+            predictions_dir,
+            select=chosen,
+            positives=gt.positives,
+            k=int(pconf["k"]),
+            tile_height=int(pconf["tile_height"]),
+        )
+        result["predictions"] = {"dir": str(predictions_dir), "pictures": len(chosen)}
+    return result
+
+
+def main(
+    conf: Mapping[str, Any] | None,
+    database_dir: str | Path,
+    query_dir: str | Path,
+    output: str | Path,
+    *,
+    overwrite: bool = False,
+    **kwargs: Any,
+) -> Path:
+    """Run :func:`evaluate` and write its result as JSON to ``output``; returns ``output``.
+
+    Keyword arguments are those of :func:`evaluate`; an existing ``output`` is
+    refused unless ``overwrite``.
+    """
+    output = Path(output)
+    _output_free(output, overwrite, "results file")
+    result = evaluate(conf, database_dir, query_dir, overwrite=overwrite, **kwargs)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = output.with_name(output.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2) + "\n")
+    tmp.replace(output)
+    logger.info("wrote %s", output)
+    return output

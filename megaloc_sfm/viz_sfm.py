@@ -1,0 +1,204 @@
+"""A top-down picture of a reconstruction: 3D points and camera positions (PNG).
+
+The view plane is chosen from the cameras: "up" is the mean of the cameras'
+up vectors (most photos are taken upright), or, when the cameras disagree,
+the direction in which the camera centres (then the points) spread least. In
+the plane, the horizontal axis follows the main spread of the cameras, so a
+street walk reads left to right.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+_AGREE = 0.5  # |mean of unit up vectors| above which the cameras agree on "up"
+
+
+def _least_spread(x: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Principal axes of ``x [N, 3]`` (rows of the returned ``[3, 3]``, most spread first)."""
+    if len(x) < 3:
+        return None
+    c = x - x.mean(0)
+    _, s, vt = np.linalg.svd(c, full_matrices=False)
+    if s.size < 3 or s[1] <= 1e-9 * max(s[0], 1e-12):
+        return None  # collinear or a single point: the normal is undetermined
+    return vt, s
+
+
+def topdown_frame(
+    centers: np.ndarray, ups: np.ndarray | None = None, points: np.ndarray | None = None
+) -> np.ndarray:
+    """Axes of the top-down view.
+
+    Args:
+        centers: camera centres ``[N, 3]`` (world).
+        ups: the cameras' up directions ``[N, 3]`` (world), or None.
+        points: 3D points ``[M, 3]``, used when the cameras alone do not fix
+            the plane.
+    Returns:
+        ``[3, 3]`` rows ``(e1, e2, up)``: orthonormal, right-handed, so that
+        ``(x @ e1, x @ e2)`` is the view from above (not mirrored).
+    """
+    centers = np.asarray(centers, np.float64).reshape(-1, 3)
+    up = None
+    mean_up = None
+    if ups is not None and len(ups):
+        u = np.asarray(ups, np.float64).reshape(-1, 3)
+        u = u / np.linalg.norm(u, axis=1, keepdims=True).clip(1e-12)
+        mean_up = u.mean(0)
+        if np.linalg.norm(mean_up) > _AGREE:
+            up = mean_up / np.linalg.norm(mean_up)
+    if up is None:
+        for cloud in (centers, points):
+            if cloud is None:
+                continue
+            pca = _least_spread(np.asarray(cloud, np.float64).reshape(-1, 3))
+            if pca is not None:
+                up = pca[0][2]
+                break
+    if up is None:
+        up = np.array([0.0, -1.0, 0.0])  # COLMAP's camera y points down
+    if mean_up is not None and float(up @ mean_up) < 0:
+        up = -up
+    flat = centers - np.outer(centers @ up, up)
+    e1 = None
+    if len(flat) >= 2:
+        c = flat - flat.mean(0)
+        _, s, vt = np.linalg.svd(c, full_matrices=False)
+        if s[0] > 1e-9:
+            e1 = vt[0]
+    if e1 is None:
+        e1 = np.cross(up, [1.0, 0.0, 0.0])
+        if np.linalg.norm(e1) < 1e-6:
+            e1 = np.cross(up, [0.0, 0.0, 1.0])
+    e1 = e1 - (e1 @ up) * up
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    return np.stack([e1, e2, up])
+
+
+def _load(reconstruction: Any) -> Any:
+    import pycolmap
+
+    if isinstance(reconstruction, str | Path):
+        return pycolmap.Reconstruction(str(reconstruction))
+    return reconstruction
+
+
+def camera_poses(reconstruction: Any) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """Registered images of a pycolmap reconstruction.
+
+    Returns:
+        ``(names, centers [N, 3], ups [N, 3], viewing_dirs [N, 3])`` in world
+        coordinates, sorted by name.
+    """
+    names, centers, ups, dirs = [], [], [], []
+    for image in reconstruction.images.values():
+        if not image.has_pose:
+            continue
+        rot = image.cam_from_world().rotation.matrix()  # world -> camera
+        names.append(image.name)
+        centers.append(np.asarray(image.projection_center()))
+        ups.append(-rot[1])  # camera -y, in world coordinates
+        dirs.append(rot[2])
+    order = np.argsort(names, kind="stable")
+    arr = [np.asarray(a, np.float64).reshape(-1, 3)[order] for a in (centers, ups, dirs)]
+    return [names[i] for i in order], arr[0], arr[1], arr[2]
+
+
+def plot_reconstruction_topdown(
+    reconstruction: Any,
+    path: str | Path,
+    *,
+    title: str | None = None,
+    max_points: int = 200_000,
+    size_inches: float = 8.0,
+    dpi: int = 120,
+) -> Path:
+    """Write a top-down plot of ``reconstruction`` (a pycolmap.Reconstruction or its folder).
+
+    Points are coloured by height (along the up axis, so walls and ground read
+    apart even for white stone), camera centres as red dots with a
+    short stroke in the viewing direction; the axis limits keep 98 % of the
+    points so that a few far outliers do not shrink the scene. The picture is
+    ``size_inches * dpi`` pixels square.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    rec = _load(reconstruction)
+    names, centers, ups, dirs = camera_poses(rec)
+    pts = [p for p in rec.points3D.values()]
+    xyz = np.array([p.xyz for p in pts], np.float64).reshape(-1, 3)
+    if len(xyz) > max_points:
+        keep = np.random.default_rng(0).choice(len(xyz), max_points, replace=False)
+        xyz = xyz[keep]
+    axes = topdown_frame(centers, ups, xyz)
+    p2 = xyz @ axes[:2].T
+    c2 = centers @ axes[:2].T
+    d2 = dirs @ axes[:2].T
+    both = np.concatenate([p2, c2]) if len(p2) else c2
+    fig, ax = plt.subplots(figsize=(size_inches, size_inches), dpi=dpi)
+    try:
+        if len(both):
+            lo = np.percentile(p2, 1, axis=0) if len(p2) > 50 else both.min(0)
+            hi = np.percentile(p2, 99, axis=0) if len(p2) > 50 else both.max(0)
+            lo = np.minimum(lo, c2.min(0, initial=np.inf))
+            hi = np.maximum(hi, c2.max(0, initial=-np.inf))
+            span = float(max(hi[0] - lo[0], hi[1] - lo[1], 1e-6))
+            mid = (lo + hi) / 2
+            ax.set_xlim(mid[0] - 0.55 * span, mid[0] + 0.55 * span)
+            ax.set_ylim(mid[1] - 0.55 * span, mid[1] + 0.55 * span)
+            if len(p2):
+                height = xyz @ axes[2]
+                h_lo, h_hi = np.percentile(height, [2, 98]) if len(height) > 50 else (None, None)
+                size = float(np.clip(6000.0 / len(p2), 0.5, 6.0))
+                order = np.argsort(height)  # higher points drawn on top
+                sc = ax.scatter(
+                    p2[order, 0],
+                    p2[order, 1],
+                    s=size,
+                    c=height[order],
+                    cmap="viridis",
+                    vmin=h_lo,
+                    vmax=h_hi,
+                    marker=".",
+                    linewidths=0,
+                )
+                fig.colorbar(sc, ax=ax, shrink=0.6, pad=0.02, label="height (along up)")
+            if len(c2):
+                norm = np.linalg.norm(d2, axis=1, keepdims=True).clip(1e-9)
+                seg = 0.04 * span * d2 / norm
+                for c, s in zip(c2, seg, strict=True):
+                    ax.plot([c[0], c[0] + s[0]], [c[1], c[1] + s[1]], color="#b00000", lw=1.2)
+                ax.scatter(
+                    c2[:, 0],
+                    c2[:, 1],
+                    s=22,
+                    c="#e00000",
+                    edgecolors="black",
+                    linewidths=0.4,
+                    zorder=3,
+                    label="camera centres",
+                )
+                ax.legend(loc="upper right", fontsize=8)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("reconstruction units (main direction of the cameras)")
+        ax.set_ylabel("reconstruction units")
+        ax.set_title(title or f"top-down view: {len(names)} cameras, {len(rec.points3D)} points")
+        ax.grid(True, lw=0.3, alpha=0.5)
+        fig.tight_layout()
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=dpi, format="png")
+    finally:
+        plt.close(fig)
+    return path

@@ -1,0 +1,278 @@
+"""megaloc-eval: recall maths, ground truth sources, and the pipeline on bundled photos."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from megaloc_sfm.evaluate import evaluate, first_positive_rank, recall_at_n
+from megaloc_sfm.ground_truth import (
+    GroundTruthError,
+    latlon_to_local,
+    latlon_to_utm,
+    load_ground_truth,
+    parse_utm_name,
+    positives_within,
+    read_ground_truth_file,
+    utm_zone,
+)
+
+PRESET = "megaloc-max168"  # corridor (160x120) and Lund (-> 168x126) stay small: fast on a CPU
+
+
+# ----------------------------------------------------------------------------- recall maths
+
+
+def test_recall_on_handmade_rankings() -> None:
+    ranked = np.array(
+        [
+            [4, 2, 7, 1, 0, 3],  # positive 4 at rank 1
+            [5, 6, 3, 9, 8, 0],  # positive 3 at rank 3
+            [1, 2, 3, 4, 5, 6],  # positives 8, 9: never retrieved
+            [9, 8, 7, 6, 5, 0],  # positive 0 at rank 6
+        ]
+    )
+    positives = [np.array([4]), np.array([3, 11]), np.array([8, 9]), np.array([0])]
+    assert first_positive_rank(ranked, positives).tolist() == [0, 2, -1, 5]
+    r = recall_at_n(ranked, positives, (1, 2, 3, 5, 6, 20))
+    assert r == {1: 25.0, 2: 25.0, 3: 50.0, 5: 50.0, 6: 75.0, 20: 75.0}
+    # -1 fills (a database smaller than k) never count, even if -1 were listed
+    padded = np.array([[2, -1, -1], [-1, -1, -1]])
+    assert recall_at_n(padded, [np.array([2]), np.array([-1, 0])], (1, 3)) == {1: 50.0, 3: 50.0}
+    with pytest.raises(ValueError, match="positive"):
+        recall_at_n(ranked, [*positives[:3], np.array([], np.int64)])
+
+
+# ----------------------------------------------------------------------------- ground truth
+
+
+def test_ground_truth_file(tmp_path: Path) -> None:
+    gt = tmp_path / "gt.txt"
+    gt.write_text(
+        "# comment line\n"
+        "q1.jpg d2.jpg d0.jpg   # trailing comment\n"
+        "q2.jpg\n"
+        "q1.jpg d1.jpg\n"
+        "qX.jpg d0.jpg\n"
+        "q3.jpg dZ.jpg d1.jpg\n"
+    )
+    pos, notes = read_ground_truth_file(
+        gt, ["q1.jpg", "q2.jpg", "q3.jpg", "q4.jpg"], ["d0.jpg", "d1.jpg", "d2.jpg"]
+    )
+    assert [p.tolist() for p in pos] == [[0, 1, 2], [], [1], []]
+    joined = " ".join(notes)
+    assert "1 query name" in joined and "1 database name" in joined and "1 query image" in joined
+    with pytest.raises(GroundTruthError, match="names none"):
+        read_ground_truth_file(gt, ["other.jpg"], ["d0.jpg"])
+    with pytest.raises(GroundTruthError, match="not found"):
+        read_ground_truth_file(tmp_path / "missing.txt", ["q1.jpg"], ["d0.jpg"])
+
+
+def test_utm_and_local_projection() -> None:
+    # the central meridian of zone 31 at the equator is (500000, 0) by definition
+    e, n, zone, letter = latlon_to_utm(0.0, 3.0)
+    assert (float(e), float(n), zone) == (pytest.approx(500000.0), pytest.approx(0.0, abs=1e-6), 31)
+    # on the central meridian the northing is 0.9996 x the WGS84 meridian arc (4984944.38 m at 45°)
+    _, n45, _, _ = latlon_to_utm(45.0, 3.0)
+    assert float(n45) == pytest.approx(0.9996 * 4984944.378, abs=0.05)
+    # the CN Tower, Toronto: 17T 630084 4833439 (a standard worked example)
+    e, n, zone, letter = latlon_to_utm(43.642567, -79.387139)
+    assert (round(float(e)), round(float(n)), zone, letter) == (630084, 4833439, 17, "T")
+    assert utm_zone(60.0, 5.0) == (32, "V")  # the Norway exception
+    assert latlon_to_utm(-33.87, 151.21)[1] > 6e6  # false northing in the south
+    # a local plane and UTM agree on distances over a few hundred metres (UTM scale ~0.9997)
+    lat = np.array([55.6980, 55.7000, 55.6990])
+    lon = np.array([13.1950, 13.1970, 13.2000])
+    xy = latlon_to_local(lat, lon)
+    ue, un, _, _ = latlon_to_utm(lat, lon)
+    for i, j in [(0, 1), (0, 2), (1, 2)]:
+        d_local = float(np.hypot(*(xy[i] - xy[j])))
+        d_utm = float(np.hypot(ue[i] - ue[j], un[i] - un[j]))
+        assert d_utm / d_local == pytest.approx(1.0, abs=1e-3)
+
+
+def _utm_name(east: float, north: float, zone: int = 33, letter: str = "U") -> str:
+    return f"@{east:.2f}@{north:.2f}@{zone}@{letter}@55.7@13.2@pano@@@@@@@.jpg"
+
+
+def test_utm_names_distance_threshold(tmp_path: Path) -> None:
+    base_e, base_n = 387000.0, 6173000.0
+    db = [_utm_name(base_e + 10.0 * i, base_n) for i in range(6)]  # every 10 m along east
+    queries = [_utm_name(base_e + 3.0, base_n + 4.0), _utm_name(base_e + 200.0, base_n)]
+    assert parse_utm_name("sub/" + db[1])[:4] == (base_e + 10.0, base_n, 33, "U")
+    assert parse_utm_name("plain.jpg") is None
+    gt = load_ground_truth(tmp_path, queries, tmp_path, db, positive_dist=25.0)
+    assert gt.source == "utm-names"
+    # query 0 is 5 m from db 0, then sqrt(7^2+4^2)=8.1, 17.5, 27.3 m...: three within 25 m
+    assert gt.positives[0].tolist() == [0, 1, 2]
+    assert gt.positives[1].tolist() == []  # 150 m from the last one: no positive
+    tight = load_ground_truth(tmp_path, queries, tmp_path, db, positive_dist=8.0)
+    assert tight.positives[0].tolist() == [0]
+    with pytest.raises(GroundTruthError, match="positive-dist"):
+        load_ground_truth(tmp_path, queries, tmp_path, db, positive_dist=0.0)
+    # names without coordinates and no GPS in EXIF: a clear error saying what to provide
+    for n in ("a.png", "b.png"):
+        Image.new("RGB", (8, 8)).save(tmp_path / n)
+    with pytest.raises(GroundTruthError, match="--ground-truth"):
+        load_ground_truth(tmp_path, ["a.png"], tmp_path, ["b.png"])
+
+
+def test_positives_within_matches_brute_force() -> None:
+    rng = np.random.default_rng(1)
+    q, d = rng.uniform(0, 100, (30, 2)), rng.uniform(0, 100, (50, 2))
+    got = positives_within(q, d, 20.0)
+    for i in range(30):
+        dist = np.linalg.norm(d - q[i], axis=1)
+        assert sorted(got[i].tolist()) == np.flatnonzero(dist <= 20.0).tolist()
+        assert np.all(np.diff(dist[got[i]]) >= 0)  # sorted by distance
+
+
+def test_gps_ground_truth_from_lund_exif(data_dir: Path) -> None:
+    from megaloc_sfm.io.exif import read_gps
+
+    root = data_dir / "lund" / "images"
+    names = sorted(p.name for p in root.glob("*.jpg"))
+    queries, db = names[1::3], [n for i, n in enumerate(names) if i % 3 != 1]
+    gt = load_ground_truth(root, queries, root, db, positive_dist=15.0)
+    assert gt.source == "exif-gps"
+    # positives agree with great-circle distances computed independently
+    r = 6371008.8
+    for qi, q in enumerate(queries):
+        la, lo = read_gps(root / q)
+        expect = []
+        for di, d in enumerate(db):
+            lb, lob = read_gps(root / d)
+            dp, dl = math.radians(lb - la), math.radians(lob - lo)
+            h = (
+                math.sin(dp / 2) ** 2
+                + math.cos(math.radians(la)) * math.cos(math.radians(lb)) * math.sin(dl / 2) ** 2
+            )
+            dist = 2 * r * math.asin(math.sqrt(h))
+            assert abs(dist - 15.0) > 0.05  # no case on the edge of the threshold
+            if dist <= 15.0:
+                expect.append(di)
+        assert sorted(gt.positives[qi].tolist()) == expect
+    assert sum(len(p) > 0 for p in gt.positives) >= len(queries) - 1
+
+
+# ----------------------------------------------------------------------------- pipeline
+
+
+def test_copied_queries_reach_full_recall(tmp_path: Path, data_dir: Path, fill_rule_model) -> None:
+    src = data_dir / "lund" / "images"
+    db_dir, q_dir = tmp_path / "db", tmp_path / "q"
+    db_dir.mkdir()
+    q_dir.mkdir()
+    names = sorted(p.name for p in src.glob("*.jpg"))[::3]  # 10 images, ~20 m apart
+    for n in names:
+        shutil.copy(src / n, db_dir / n)
+    lines = []
+    for n in names[::2]:
+        shutil.copy(src / n, q_dir / f"copy_of_{n}")
+        lines.append(f"copy_of_{n} {n}")
+    gt = tmp_path / "gt.txt"
+    gt.write_text("\n".join(lines) + "\n")
+    (db_dir / "broken.jpg").write_bytes(b"not a jpeg")  # unreadable: left out, not fatal
+    conf = {"extract": PRESET, "extract_overrides": {"device": "cpu", "num_workers": 0}}
+    result = evaluate(
+        conf, db_dir, q_dir, ground_truth=gt, cache_dir=tmp_path / "cache", model=fill_rule_model
+    )
+    assert result["num_evaluated"] == 5 and result["num_database"] == 10
+    assert result["recall"]["1"] == 100.0
+
+
+def test_corridor_end_to_end_cli(tmp_path: Path, data_dir: Path, fill_rule_weights: Path) -> None:
+    from megaloc_sfm.cli.evaluate import main
+
+    corridor = data_dir / "corridor"
+    db_dir, q_dir = tmp_path / "ref", tmp_path / "query"
+    db_dir.mkdir()
+    q_dir.mkdir()
+    for i in range(0, 60, 3):  # 20 database and 20 query images of the first half of the walk
+        shutil.copy(corridor / "ref" / f"{i:07d}.jpg", db_dir)
+        shutil.copy(corridor / "query" / f"{i + 1:07d}.jpg", q_dir)
+    out = tmp_path / "results.json"
+    argv = [
+        "--database",
+        str(db_dir),
+        "--queries",
+        str(q_dir),
+        "--ground-truth",
+        str(corridor / "ground_truth.txt"),
+        "--conf",
+        PRESET,
+        "--weights",
+        str(fill_rule_weights),
+        "--output",
+        str(out),
+        "--device",
+        "cpu",
+        "--num-workers",
+        "0",
+        "--save-predictions",
+        "3",
+        "--predictions-k",
+        "4",
+    ]
+    assert main(argv) == 0
+    res = json.loads(out.read_text())
+    assert list(res["recall"]) == ["1", "5", "10", "20"]
+    vals = list(res["recall"].values())
+    assert all(0 <= v <= 100 for v in vals) and vals == sorted(vals)
+    assert vals[-1] == 100.0  # 20 database images: the positive is always in the top 20
+    # each corridor query has a positive among every third reference within +-2 places
+    assert res["num_evaluated"] == 20 and res["num_without_positive"] == 0
+    pred = tmp_path / "predictions"
+    pictures = sorted(pred.glob("*.png"))
+    assert len(pictures) == 3
+    rows = [ln.split("\t") for ln in (pred / "predictions.tsv").read_text().splitlines()[1:]]
+    assert len(rows) == 20 * 20 and {r[4] for r in rows} <= {"0", "1"}
+    # recall@1 from the tsv equals the reported one
+    top1 = [r for r in rows if r[1] == "1"]
+    assert 100 * sum(r[4] == "1" for r in top1) / 20 == pytest.approx(res["recall"]["1"])
+    # the existing results file is kept unless --overwrite; the cached descriptors are reused
+    cache = sorted((tmp_path / "megaloc_eval_cache").glob("*.h5"))
+    assert len(cache) == 2
+    assert main(argv) == 1
+    mtimes = [c.stat().st_mtime_ns for c in cache]
+    shutil.rmtree(pred)
+    assert main([*argv, "--overwrite"]) == 0
+    assert [c.stat().st_mtime_ns for c in cache] == mtimes
+    assert json.loads(out.read_text())["recall"] == res["recall"]
+
+
+def test_utm_named_set_end_to_end(tmp_path: Path, data_dir: Path, fill_rule_model) -> None:
+    """Positives come from the names and --positive-dist; far queries are left out."""
+    src = sorted((data_dir / "lund" / "images").glob("*.jpg"))[::7]  # 5 photos
+    db_dir, q_dir = tmp_path / "db", tmp_path / "q"
+    db_dir.mkdir()
+    q_dir.mkdir()
+    e0, n0 = 387000.0, 6173000.0
+    for i, p in enumerate(src):
+        shutil.copy(p, db_dir / _utm_name(e0 + 20.0 * i, n0))
+    # queries: copies of db 0 and db 3 placed 6 m north of them, and db 1's copy 500 m away
+    shutil.copy(src[0], q_dir / _utm_name(e0, n0 + 6.0))
+    shutil.copy(src[3], q_dir / _utm_name(e0 + 60.0, n0 + 6.0))
+    shutil.copy(src[1], q_dir / _utm_name(e0 + 20.0, n0 + 500.0))
+    conf = {
+        "extract": PRESET,
+        "extract_overrides": {"device": "cpu", "num_workers": 0},
+        "positive_dist": 10.0,
+    }
+    res = evaluate(conf, db_dir, q_dir, cache_dir=tmp_path / "cache", model=fill_rule_model)
+    assert res["ground_truth"] == "utm-names"
+    assert res["num_evaluated"] == 2 and res["num_without_positive"] == 1
+    assert res["queries_without_positive"] == [_utm_name(e0 + 20.0, n0 + 500.0)]
+    assert res["recall"]["1"] == 100.0  # the copies find their originals, the only positives
+    # 5 m: no query is within reach of any database image
+    from megaloc_sfm.evaluate import EvaluationError
+
+    conf["positive_dist"] = 5.0
+    with pytest.raises(EvaluationError, match="no query has a positive"):
+        evaluate(conf, db_dir, q_dir, cache_dir=tmp_path / "cache", model=fill_rule_model)
