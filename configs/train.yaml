@@ -1,0 +1,56 @@
+# MegaLoc's training mixture (paper, section 2 and implementation details):
+# one sub-batch of 32 places x 4 images per dataset per iteration, two for SF-XL
+# (frontal + lateral), i.e. 6 sub-batches of 128 images at 224x224, 40k iterations,
+# multi-similarity loss per sub-batch, one backward per sub-batch, one AdamW step.
+# Set each dataset's root (and msls.descriptors for hard-place batches), e.g.
+#   megaloc-train --config configs/train.yaml --output runs/megaloc \
+#     datasets.0.root=/data/sf_xl/processed/train datasets.1.root=/data/gsv_cities ...
+seed: 0
+device: auto
+weights: null            # starting point; null: $MEGALOC_WEIGHTS, then the hub
+datasets:
+  - type: sf_xl          # EigenPlaces classes: gives 2 sub-batches (frontal, lateral)
+    root: /data/sf_xl/processed/train
+    cell_size: 15.0
+    group_stride: 3
+    focal_distance: 10.0
+    min_images: 4
+    panoramas: true
+  - type: gsv_cities
+    root: /data/gsv_cities
+  - type: msls           # hard-place batches when descriptors are given
+    root: /data/msls
+    descriptors: null    # e.g. megaloc-extract --images /data/msls --output msls.h5
+  - type: colmap         # MegaScenes: reconstructions with their images
+    root: /data/megascenes/images
+    reconstructions: /data/megascenes/sparse
+    min_overlap: 0.01
+  - type: posed          # ScanNet scans (scene/color + scene/pose)
+    root: /data/scannet/scans
+    max_distance: 10.0
+    max_angle: 30.0
+train:
+  iterations: 40000
+  places_per_batch: 32
+  images_per_place: 4
+  image_size: 224
+  trainable_blocks: 4
+  lr: 6.0e-5             # SALAD's value; the MegaLoc paper does not give its learning rate
+  weight_decay: 1.0e-4
+  warmup: 1000
+  schedule: cosine
+  min_lr_ratio: 0.1
+  grad_clip: null
+  precision: bf16
+  num_workers: 8
+  log_every: 50
+  save_every: 1000
+loss: {alpha: 1.0, beta: 50.0, base: 0.0, epsilon: 0.1}
+augment: {enabled: true, ops: 3, magnitude: 9.0}
+val:
+  root: null             # e.g. an MSLS-val or Pitts30k export: query/, ref/, ground_truth.txt
+  queries: query
+  database: ref
+  ground_truth: ground_truth.txt
+  image_size: 322
+  every: 2000

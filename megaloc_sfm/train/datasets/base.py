@@ -1,0 +1,120 @@
+"""What every training dataset provides: places made of images, sampled as quadruplets.
+
+A training *source* yields one sub-batch at a time: ``places`` groups of
+``per_place`` images, each group showing one place (one class of the
+multi-similarity loss) and no two groups showing the same place. How groups
+are formed is what differs between datasets (GSV-Cities places, SF-XL cells,
+COLMAP covisibility, pose proximity, ...).
+"""
+
+from __future__ import annotations
+
+import logging
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ...errors import UserError
+
+logger = logging.getLogger(__name__)
+
+
+class DatasetError(UserError, ValueError):
+    """A training dataset that cannot be used (missing files, bad layout, too few places)."""
+
+
+@dataclass(frozen=True)
+class ImageRef:
+    """One training image: a file, and for 360 panoramas the heading of the crop to take.
+
+    ``heading`` is a compass bearing in degrees (0 = north, 90 = east) or None
+    for an ordinary image used whole. ``pano_north`` is the horizontal position
+    of north in the panorama, as a fraction of its width.
+    """
+
+    path: Path
+    heading: float | None = None
+    pano_north: float = 0.5
+
+
+class TrainSource(ABC):
+    """A dataset that can draw sub-batches of quadruplets (abstract).
+
+    Subclasses set ``name`` and implement :meth:`sample`.
+    """
+
+    name: str = "source"
+
+    @abstractmethod
+    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
+        """``places`` lists of ``per_place`` images; list i is class i of the sub-batch."""
+
+    @property
+    @abstractmethod
+    def num_places(self) -> int:
+        """How many places (or candidate groups) the source holds, for logs and checks."""
+
+    def check(self, places: int, per_place: int) -> None:
+        """Raise DatasetError when a sub-batch of this size cannot be drawn."""
+        if self.num_places < places:
+            raise DatasetError(
+                f"dataset '{self.name}' has {self.num_places} usable places with at least "
+                f"{per_place} images, fewer than the {places} places per sub-batch; lower "
+                "train.places_per_batch or add data"
+            )
+
+    def load(self, ref: ImageRef) -> np.ndarray:
+        """Read one image as uint8 RGB ``[H, W, 3]`` (the crop for panoramas)."""
+        from ...io.images import read_image
+
+        image = read_image(ref.path)
+        if ref.heading is None:
+            return image
+        return crop_panorama(image, ref.heading, ref.pano_north)
+
+
+def crop_panorama(
+    pano: np.ndarray, heading: float, pano_north: float = 0.5, fov: float = 360 / 6.5
+) -> np.ndarray:
+    """A square-ish crop of an equirectangular panorama ``[H, W, 3]`` centred on ``heading``.
+
+    The crop spans ``fov`` degrees horizontally (SF-XL crops: 512 px of a
+    3328 px panorama) and the full height, wrapping around the seam.
+    """
+    w = pano.shape[1]
+    centre = (pano_north + heading / 360.0) % 1.0 * w
+    width = max(1, round(w * fov / 360.0))
+    start = round(centre - width / 2)
+    cols = np.arange(start, start + width) % w
+    return np.ascontiguousarray(pano[:, cols])
+
+
+def choose(rng: np.random.Generator, items: list, k: int) -> list:
+    """``k`` distinct items drawn uniformly (in random order)."""
+    idx = rng.choice(len(items), size=k, replace=False)
+    return [items[i] for i in idx]
+
+
+def sample_groups(
+    rng: np.random.Generator, groups: list[list[ImageRef]], places: int, per_place: int
+) -> list[list[ImageRef]]:
+    """Draw ``places`` distinct groups and ``per_place`` distinct images from each.
+
+    Groups with fewer than ``per_place`` images are never drawn.
+    """
+    usable = [g for g in groups if len(g) >= per_place]
+    if len(usable) < places:
+        raise DatasetError(
+            f"only {len(usable)} places have at least {per_place} images; {places} are needed"
+        )
+    return [choose(rng, g, per_place) for g in choose(rng, usable, places)]
+
+
+def require_dir(path: str | Path, what: str) -> Path:
+    """``path`` as a Path, or DatasetError naming ``what`` when it is not a folder."""
+    path = Path(path)
+    if not path.is_dir():
+        raise DatasetError(f"{what} not found: {path} (check the dataset's 'root' option)")
+    return path

@@ -1,0 +1,58 @@
+"""``folders``: one sub-folder per place, for any data without metadata.
+
+Layout::
+
+    root/
+      place_a/ img1.jpg img2.jpg img3.jpg img4.jpg ...
+      place_b/ ...
+
+Every folder (at any depth) that directly holds at least ``min_images``
+images is a place; nested folders are separate places. Images of two
+different folders must not show the same place.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .base import DatasetError, ImageRef, TrainSource, require_dir, sample_groups
+
+default_conf: dict[str, Any] = {"root": None, "min_images": 4}
+
+
+class FoldersSource(TrainSource):
+    """Places = folders of images."""
+
+    name = "folders"
+
+    def __init__(self, root: str | Path, min_images: int = 4) -> None:
+        from ...io.images import list_images
+
+        self.root = require_dir(root, "folders dataset")
+        per_dir: dict[str, list[ImageRef]] = defaultdict(list)
+        for name in list_images(self.root):
+            parent = name.rsplit("/", 1)[0] if "/" in name else ""
+            if parent:
+                per_dir[parent].append(ImageRef(self.root / name))
+        self.places = {k: v for k, v in sorted(per_dir.items()) if len(v) >= min_images}
+        if not self.places:
+            raise DatasetError(
+                f"no sub-folder of {self.root} holds {min_images} images or more; the folders "
+                "dataset needs one folder per place (root/place_name/*.jpg)"
+            )
+        self.groups = list(self.places.values())
+
+    @property
+    def num_places(self) -> int:
+        return len(self.groups)
+
+    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
+        return sample_groups(rng, self.groups, places, per_place)
+
+
+def build(conf: dict[str, Any]) -> list[TrainSource]:
+    return [FoldersSource(conf["root"], conf["min_images"])]

@@ -1,0 +1,200 @@
+"""``msls``: Mapillary Street-Level Sequences, with hard-place batches from cached descriptors.
+
+Layout (the MSLS release)::
+
+    root/train_val/{city}/{query,database}/images/{key}.jpg
+    root/train_val/{city}/{query,database}/postprocessed.csv   key, easting, northing, ...
+    root/train_val/{city}/{query,database}/seq_info.csv        key, sequence_key, frame_number
+    root/train_val/{city}/{query,database}/raw.csv             key, lon, lat, ca, ... (optional)
+
+Places: per city, images are visited in a fixed random order; an image at
+least ``place_spacing`` metres from every earlier centre becomes a centre, and
+its place holds the images within ``radius`` (25 m) of it, facing within
+``max_angle`` degrees of it when ``raw.csv`` gives compass angles (``ca``),
+from at least ``min_sequences`` sequences. A quadruplet takes its images from
+as many different sequences as possible.
+
+Batches: with ``descriptors`` (an hloc-style global-descriptor .h5 whose
+names are image paths relative to ``root``, e.g. written by ``megaloc-extract
+root``), a sub-batch gathers similar-looking places at least ``place_spacing``
+apart (CliqueMining-style hard places, see ``sampler.hard_place_batch``);
+otherwise places are random.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..sampler import hard_place_batch
+from .base import DatasetError, ImageRef, TrainSource, require_dir
+
+logger = logging.getLogger(__name__)
+
+default_conf: dict[str, Any] = {
+    "root": None,
+    "cities": None,
+    "radius": 25.0,
+    "place_spacing": 100.0,
+    "max_angle": 45.0,
+    "min_images": 4,
+    "min_sequences": 2,
+    "descriptors": None,
+    "hard_pool": 4,
+}
+
+
+def _read_csv(path: Path) -> dict[str, dict[str, str]]:
+    with path.open(newline="") as f:
+        return {row["key"]: row for row in csv.DictReader(f)}
+
+
+def read_city(city_dir: Path) -> list[dict[str, Any]]:
+    """All images of one city: dicts with path, xy (easting, northing), seq, ca (or None)."""
+    images = []
+    for sub in ("database", "query"):
+        d = city_dir / sub
+        post = d / "postprocessed.csv"
+        if not post.is_file():
+            continue
+        rows = _read_csv(post)
+        seqs = _read_csv(d / "seq_info.csv") if (d / "seq_info.csv").is_file() else {}
+        raw = _read_csv(d / "raw.csv") if (d / "raw.csv").is_file() else {}
+        for key, row in rows.items():
+            try:
+                xy = (float(row["easting"]), float(row["northing"]))
+            except (KeyError, ValueError) as err:
+                raise DatasetError(f"{post}: row {key} lacks easting/northing") from err
+            ca = raw.get(key, {}).get("ca")
+            images.append(
+                {
+                    "path": d / "images" / f"{key}.jpg",
+                    "xy": xy,
+                    "seq": seqs.get(key, {}).get("sequence_key", f"{sub}:{key}"),
+                    "ca": float(ca) if ca not in (None, "") else None,
+                }
+            )
+    return images
+
+
+def make_places(images: list[dict[str, Any]], conf: dict[str, Any], seed: int = 0):
+    """Places of one city: list of (centre xy, list of (ImageRef, sequence))."""
+    from scipy.spatial import cKDTree
+
+    if not images:
+        return []
+    xy = np.array([im["xy"] for im in images])
+    tree = cKDTree(xy)
+    order = np.random.default_rng(seed).permutation(len(images))
+    centres: list[int] = []
+    places = []
+    for i in order.tolist():
+        if centres and np.min(np.linalg.norm(xy[centres] - xy[i], axis=1)) < conf["place_spacing"]:
+            continue
+        centres.append(i)
+        members = []
+        for j in tree.query_ball_point(xy[i], conf["radius"]):
+            ca_i, ca_j = images[i]["ca"], images[j]["ca"]
+            facing_away = (
+                ca_i is not None
+                and ca_j is not None
+                and abs((ca_i - ca_j + 180) % 360 - 180) > conf["max_angle"]
+            )
+            if facing_away:
+                continue
+            members.append((ImageRef(images[j]["path"]), images[j]["seq"]))
+        if (
+            len(members) >= conf["min_images"]
+            and len({s for _, s in members}) >= conf["min_sequences"]
+        ):
+            places.append((xy[i], members))
+    return places
+
+
+def spread_sequences(rng: np.random.Generator, members: list[tuple[ImageRef, str]], k: int):
+    """``k`` images of a place, taking one per sequence in turn (random order)."""
+    by_seq: dict[str, list[ImageRef]] = defaultdict(list)
+    for ref, seq in members:
+        by_seq[seq].append(ref)
+    pools = [by_seq[s] for s in sorted(by_seq)]
+    pools = [[p[i] for i in rng.permutation(len(p))] for p in pools]
+    pools = [pools[i] for i in rng.permutation(len(pools))]
+    out: list[ImageRef] = []
+    while len(out) < k:
+        for pool in pools:
+            if pool and len(out) < k:
+                out.append(pool.pop())
+    return out
+
+
+class MSLSSource(TrainSource):
+    """Places from nearby images of several sequences; hard-place batches when descriptors exist."""
+
+    name = "msls"
+
+    def __init__(self, places, city_of, conf: dict[str, Any], root: Path) -> None:
+        self.places = places
+        self.conf = conf
+        # cities far apart: offset each city's positions so they never collide
+        self.positions = np.array([c for c, _ in places]) + np.array(city_of)[:, None] * 1e7
+        self.descriptors = None
+        if conf["descriptors"]:
+            self.descriptors = self._place_descriptors(Path(conf["descriptors"]), root)
+
+    def _place_descriptors(self, path: Path, root: Path) -> np.ndarray:
+        from ...io.h5 import read_descriptors
+
+        names, desc = read_descriptors(path)
+        index = {n: i for i, n in enumerate(names)}
+        out = np.zeros((len(self.places), desc.shape[1]), np.float32)
+        missing = 0
+        for p, (_, members) in enumerate(self.places):
+            rows = [index.get(ref.path.relative_to(root).as_posix()) for ref, _ in members]
+            rows = [r for r in rows if r is not None]
+            missing += len(members) - len(rows)
+            if rows:
+                v = desc[rows].mean(0)
+                out[p] = v / max(np.linalg.norm(v), 1e-12)
+        if missing:
+            logger.warning("%d MSLS images have no descriptor in %s", missing, path)
+        return out
+
+    @property
+    def num_places(self) -> int:
+        return len(self.places)
+
+    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
+        self.check(places, per_place)
+        if self.descriptors is not None:
+            idx = hard_place_batch(
+                rng,
+                self.descriptors,
+                self.positions,
+                places,
+                self.conf["place_spacing"],
+                self.conf["hard_pool"],
+            )
+        else:
+            idx = rng.choice(len(self.places), size=places, replace=False).tolist()
+        return [spread_sequences(rng, self.places[i][1], per_place) for i in idx]
+
+
+def build(conf: dict[str, Any]) -> list[TrainSource]:
+    root = require_dir(conf["root"], "MSLS dataset")
+    base = root / "train_val" if (root / "train_val").is_dir() else root
+    cities = conf["cities"] or sorted(d.name for d in base.iterdir() if d.is_dir())
+    places, city_of = [], []
+    for c, city in enumerate(cities):
+        if not (base / city).is_dir():
+            raise DatasetError(f"MSLS city folder not found: {base / city}")
+        city_places = make_places(read_city(base / city), conf)
+        places += city_places
+        city_of += [c] * len(city_places)
+    if not places:
+        raise DatasetError(f"no MSLS place with {conf['min_images']} images found under {base}")
+    return [MSLSSource(places, city_of, conf, root)]

@@ -1,0 +1,100 @@
+"""Periodic validation: recall@K on a place-recognition set in the ``megaloc-eval`` format.
+
+A set is a database folder, a query folder and a ground-truth file whose
+lines read ``query_name positive_db_name ...`` (``#`` comments), like
+``data/corridor`` (``query/``, ``ref/``, ``ground_truth.txt``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..errors import UserError
+from .augment import resize_square
+
+default_conf: dict[str, Any] = {
+    "root": None,  # folder holding the three below; None disables validation
+    "queries": "query",
+    "database": "ref",
+    "ground_truth": "ground_truth.txt",
+    "image_size": 322,
+    "batch_size": 16,
+    "every": 1000,  # iterations between validations (and at the end)
+    "metric": "R@1",  # the recall that picks the best checkpoint
+}
+
+
+def recall_at_k(
+    ranked: np.ndarray, positives: Sequence[np.ndarray], ks: Sequence[int] = (1, 5, 10)
+) -> dict[str, float]:
+    """Fraction of queries (with at least one positive) that have a positive in their top k.
+
+    ``ranked``: ``[Nq, >=max(ks)]`` database indices, best first.
+    Returns ``{"R@1": ..., "R@5": ..., ...}`` in percent.
+    """
+    valid = [i for i, p in enumerate(positives) if len(p)]
+    if not valid:
+        raise UserError("validation set: no query has a positive in the ground truth")
+    out = {}
+    for k in ks:
+        hits = [np.isin(ranked[i, :k], positives[i]).any() for i in valid]
+        out[f"R@{k}"] = 100.0 * float(np.mean(hits))
+    return out
+
+
+@torch.no_grad()
+def describe(
+    model: torch.nn.Module, paths: Sequence[Path], size: int, batch: int, device: torch.device
+) -> torch.Tensor:
+    """Descriptors ``[N, 8448]`` of images resized to ``size x size`` (float32, on ``device``)."""
+    from ..io.images import read_image
+    from ..models.megaloc import IMAGENET_MEAN, IMAGENET_STD
+
+    mean = torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1)
+    out = []
+    for i in range(0, len(paths), batch):
+        arr = np.stack([resize_square(read_image(p), size) for p in paths[i : i + batch]])
+        x = torch.from_numpy(arr).to(device).permute(0, 3, 1, 2).float() / 255.0
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            d = model((x - mean) / std)
+        out.append(d.float())
+    return torch.cat(out)
+
+
+class ValidationSet:
+    """Query and database images of a validation set, with each query's positives."""
+
+    def __init__(self, conf: dict[str, Any]) -> None:
+        from ..ground_truth import read_ground_truth_file
+        from ..io.images import list_images
+
+        root = Path(conf["root"])
+        self.query_dir, self.db_dir = root / conf["queries"], root / conf["database"]
+        for d in (self.query_dir, self.db_dir):
+            if not d.is_dir():
+                raise UserError(
+                    f"validation folder not found: {d} (see val.queries / val.database)"
+                )
+        self.queries, self.database = list_images(self.query_dir), list_images(self.db_dir)
+        self.positives, _ = read_ground_truth_file(
+            root / conf["ground_truth"], self.queries, self.database
+        )
+        self.conf = conf
+
+    def evaluate(self, model: torch.nn.Module, device: torch.device) -> dict[str, float]:
+        """Recall@1/5/10 of ``model`` (evaluated in eval mode, restored afterwards)."""
+        was_training = model.training
+        model.eval()
+        size, batch = self.conf["image_size"], self.conf["batch_size"]
+        q = describe(model, [self.query_dir / n for n in self.queries], size, batch, device)
+        d = describe(model, [self.db_dir / n for n in self.database], size, batch, device)
+        model.train(was_training)
+        k = min(10, len(self.database))
+        ranked = torch.topk(q @ d.T, k, dim=1).indices.cpu().numpy()
+        return recall_at_k(ranked, self.positives, [x for x in (1, 5, 10) if x <= k])

@@ -1,0 +1,80 @@
+"""torch.distributed helpers under torchrun with the gloo backend (2 CPU processes)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+from megaloc_sfm.train import distributed as dist_helpers
+
+SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import torch
+    from megaloc_sfm.train import distributed as d
+
+    info = d.setup("cpu")
+    torch.manual_seed(info.rank)
+    params = [torch.nn.Parameter(torch.randn(5, 3)), torch.nn.Parameter(torch.randn(7)),
+              torch.nn.Parameter(torch.randn(2, 2))]
+    d.broadcast_parameters(params)
+    for p in params:
+        p.grad = torch.full_like(p, float(info.rank + 1)) * torch.arange(p.numel()).view_as(p)
+    d.average_gradients(params, bucket=10)  # several buckets, one tensor larger than a bucket
+    mean = d.reduce_mean(float(info.rank), torch.device("cpu"))
+    out = {"rank": info.rank, "world": info.world_size, "mean": mean,
+           "values": [p.detach().flatten().tolist() for p in params],
+           "grads": [p.grad.flatten().tolist() for p in params]}
+    json.dump(out, open(sys.argv[1] + f"/rank{info.rank}.json", "w"))
+    d.teardown()
+    """
+)
+
+
+def test_gloo_two_ranks_average_gradients(tmp_path):
+    script = tmp_path / "worker.py"
+    script.write_text(SCRIPT)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            "29517",
+            str(script),
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
+    assert (r0["world"], r1["world"]) == (2, 2)
+    assert r0["mean"] == r1["mean"] == 0.5
+    assert r0["values"] == r1["values"]  # rank 0's parameters everywhere
+    for g0, g1 in zip(r0["grads"], r1["grads"], strict=True):
+        assert g0 == g1
+        assert np.allclose(g0, 1.5 * np.arange(len(g0)))  # mean of (1, 2) x index
+
+
+def test_single_process_helpers_are_no_ops(monkeypatch):
+    import torch
+
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    info = dist_helpers.setup("cpu")
+    assert (info.rank, info.world_size, info.is_main) == (0, 1, True)
+    p = torch.nn.Parameter(torch.ones(3))
+    p.grad = torch.full((3,), 2.0)
+    dist_helpers.average_gradients([p])
+    assert p.grad.tolist() == [2.0, 2.0, 2.0]
+    assert dist_helpers.reduce_mean(3.0, torch.device("cpu")) == 3.0
