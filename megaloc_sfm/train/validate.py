@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import UserError
+from ..evaluate import recall_at_n
 from .augment import resize_square
 
 default_conf: dict[str, Any] = {
@@ -27,24 +28,6 @@ default_conf: dict[str, Any] = {
     "every": 1000,  # iterations between validations (and at the end)
     "metric": "R@1",  # the recall that picks the best checkpoint
 }
-
-
-def recall_at_k(
-    ranked: np.ndarray, positives: Sequence[np.ndarray], ks: Sequence[int] = (1, 5, 10)
-) -> dict[str, float]:
-    """Fraction of queries (with at least one positive) that have a positive in their top k.
-
-    ``ranked``: ``[Nq, >=max(ks)]`` database indices, best first.
-    Returns ``{"R@1": ..., "R@5": ..., ...}`` in percent.
-    """
-    valid = [i for i, p in enumerate(positives) if len(p)]
-    if not valid:
-        raise UserError("validation set: no query has a positive in the ground truth")
-    out = {}
-    for k in ks:
-        hits = [np.isin(ranked[i, :k], positives[i]).any() for i in valid]
-        out[f"R@{k}"] = 100.0 * float(np.mean(hits))
-    return out
 
 
 @torch.no_grad()
@@ -97,4 +80,10 @@ class ValidationSet:
         model.train(was_training)
         k = min(10, len(self.database))
         ranked = torch.topk(q @ d.T, k, dim=1).indices.cpu().numpy()
-        return recall_at_k(ranked, self.positives, [x for x in (1, 5, 10) if x <= k])
+        valid = [i for i, p in enumerate(self.positives) if len(p)]
+        if not valid:
+            raise UserError("validation set: no query has a positive in the ground truth")
+        recall = recall_at_n(
+            ranked[valid], [self.positives[i] for i in valid], [n for n in (1, 5, 10) if n <= k]
+        )
+        return {f"R@{n}": value for n, value in recall.items()}
