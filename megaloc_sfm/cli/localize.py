@@ -1,0 +1,129 @@
+"""megaloc-localize: poses of query images in a pycolmap reference model."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .common import add_common_args, run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="megaloc-localize",
+        description="Localize query images in a COLMAP model: MegaLoc retrieval, SIFT matching "
+        "against the retrieved reference images, 2D-3D through their tracks, pycolmap LO-RANSAC "
+        "absolute pose and refinement. Writes 'name qw qx qy qz tx ty tz' (world to camera).",
+    )
+    p.add_argument("--reference", type=Path, help="reference COLMAP model (e.g. OUTPUTS/sfm)")
+    p.add_argument("--reference-images", type=Path, help="the reference model's image folder")
+    p.add_argument(
+        "--reference-db",
+        type=Path,
+        default=None,
+        help="the model's COLMAP database (default: database.db in or beside --reference)",
+    )
+    p.add_argument(
+        "--queries",
+        type=Path,
+        help="query image folder, or an hloc query list 'name MODEL W H params...'",
+    )
+    p.add_argument(
+        "--query-images",
+        type=Path,
+        default=None,
+        help="folder the query list's names are relative to (default: the list's folder)",
+    )
+    p.add_argument("--output", type=Path, help="pose file to write, e.g. poses.txt")
+    p.add_argument("--config", type=Path, default=None, help="YAML, e.g. configs/localize.yaml")
+    p.add_argument("--num", type=int, default=None, help="retrieved images per query (default 10)")
+    p.add_argument("--ransac-threshold", type=float, default=None, help="px (default 12)")
+    p.add_argument("--min-inliers", type=int, default=None, help="default 12")
+    p.add_argument("--max-image-size", type=int, default=None, help="query SIFT long side, px")
+    p.add_argument(
+        "--fallback",
+        choices=["none", "top1"],
+        default=None,
+        help="top1: give failed queries the pose of their top-1 reference image",
+    )
+    p.add_argument(
+        "--evaluate",
+        type=Path,
+        default=None,
+        metavar="GT_POSES",
+        help="ground-truth poses (same format): print the share within each threshold",
+    )
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+    add_common_args(p, weights=True)
+    return p
+
+
+def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    from ..colmap.localize import default_conf
+    from ..config import load_yaml, merge_conf, parse_dotlist
+
+    conf = merge_conf(default_conf, load_yaml(args.config) if args.config else {}, "config")
+    conf = merge_conf(conf, parse_dotlist(args.set), "set")
+    for key, value in {
+        "num": args.num,
+        "ransac_threshold": args.ransac_threshold,
+        "min_inliers": args.min_inliers,
+        "fallback": args.fallback,
+    }.items():
+        if value is not None:
+            conf[key] = value
+    if args.max_image_size is not None:
+        conf["features"]["max_image_size"] = args.max_image_size
+    return conf
+
+
+def _body(args: argparse.Namespace) -> int:
+    import pycolmap
+
+    from ..colmap import localize, pose_eval
+    from ..errors import UserError
+
+    pycolmap.logging.alsologtostderr = bool(args.verbose)
+    if args.output is None:
+        raise UserError("--output is required (the pose file to write)")
+    localize_args = (args.reference, args.reference_images, args.queries)
+    if any(a is not None for a in localize_args):
+        if any(a is None for a in localize_args):
+            raise UserError("--reference, --reference-images and --queries go together")
+        localize.main(
+            conf_from_args(args),
+            args.reference,
+            args.reference_images,
+            args.queries,
+            args.output,
+            query_images=args.query_images,
+            reference_db=args.reference_db,
+            weights=args.weights,
+        )
+        summary = json.loads(localize.log_path(args.output).read_text())["summary"]
+        print(f"localized {summary['localized']} of {summary['queries']} queries: {args.output}")
+        if summary["failed"]:
+            print("not localized: " + " ".join(summary["failed"]))
+    elif args.evaluate is None:
+        raise UserError("give --reference/--reference-images/--queries, or --evaluate GT_POSES")
+    if args.evaluate is not None:
+        result = pose_eval.evaluate_poses(
+            pose_eval.read_poses(args.output), pose_eval.read_poses(args.evaluate)
+        )
+        out = args.output.with_name(args.output.stem + "_eval.json")
+        out.write_text(json.dumps(result, indent=2))
+        shown = pose_eval.format_recall(result)
+        print(f"{result['localized']}/{result['queries']} localized; {shown}")
+        print(f"per-query errors: {out}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(build_parser(), _body, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,112 @@
+"""megaloc-sfm: a pycolmap reconstruction from MegaLoc-retrieved pairs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .common import add_common_args, run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="megaloc-sfm",
+        description="Structure from motion with pycolmap on image pairs found by MegaLoc. "
+        "Stages (descriptors, pairs, SIFT, matching, mapping) are skipped when their outputs "
+        "exist and their inputs are unchanged.",
+    )
+    p.add_argument("--images", type=Path, required=True, help="image folder (searched recursively)")
+    p.add_argument("--outputs", type=Path, required=True, help="output folder")
+    p.add_argument("--config", type=Path, default=None, help="YAML config, e.g. configs/sfm.yaml")
+    p.add_argument("--image-list", type=Path, default=None, help="only these images (one per line)")
+    p.add_argument("--num", type=int, default=None, help="retrieved pairs per image (default 20)")
+    p.add_argument("--retrieval", choices=["megaloc", "exhaustive", "sequential"], default=None)
+    p.add_argument("--max-image-size", type=int, default=None, help="SIFT long side, px")
+    p.add_argument(
+        "--camera-mode",
+        choices=["auto", "single", "per_folder", "per_image"],
+        default=None,
+        help="single: one shared camera; per_folder; per_image; auto: shared when same size+EXIF",
+    )
+    p.add_argument("--mapper", choices=["incremental", "global"], default=None)
+    p.add_argument("--min-registered", type=int, default=None, help="fail below this many images")
+    p.add_argument("--threads", type=int, default=None, help="pycolmap threads (-1: all cores)")
+    p.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config overrides, e.g. mapping.incremental.mapper.init_min_num_inliers=50",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace files no run recorded")
+    add_common_args(p, weights=True)
+    return p
+
+
+def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The config file, then --set, then the dedicated options (strictly merged later)."""
+    from ..colmap.sfm import default_conf
+    from ..config import load_yaml, merge_conf, parse_dotlist
+
+    conf = merge_conf(default_conf, load_yaml(args.config) if args.config else {}, "config")
+    conf = merge_conf(conf, parse_dotlist(args.set), "set")
+    flags: dict[str, Any] = {
+        "num_pairs": args.num,
+        "retrieval": args.retrieval,
+        "min_registered": args.min_registered,
+    }
+    for key, value in flags.items():
+        if value is not None:
+            conf[key] = value
+    if args.max_image_size is not None:
+        conf["features"]["max_image_size"] = args.max_image_size
+    if args.camera_mode is not None:
+        conf["features"]["camera_mode"] = args.camera_mode
+    if args.mapper is not None:
+        conf["mapping"]["mapper"] = args.mapper
+    if args.threads is not None:
+        for key in ("features", "matching", "mapping"):
+            conf[key]["num_threads"] = args.threads
+    return conf
+
+
+def _body(args: argparse.Namespace) -> int:
+    import pycolmap
+
+    from ..colmap import sfm
+    from ..colmap.reconstruction import MappingError
+
+    pycolmap.logging.alsologtostderr = bool(args.verbose)
+    conf = conf_from_args(args)
+    summary_path = args.outputs / sfm.SUMMARY_NAME
+    try:
+        model = sfm.main(
+            conf,
+            args.images,
+            args.outputs,
+            image_list=args.image_list,
+            weights=args.weights,
+            overwrite=args.overwrite,
+        )
+    except MappingError:
+        print(f"summary: {summary_path}")
+        raise
+    print(f"summary: {summary_path}")
+    s = json.loads(summary_path.read_text())
+    print(
+        f"model: {model} ({s['registered']}/{s['images']} images, {s['points']} points, "
+        f"mean reprojection error {s['mean_reprojection_error']:.2f} px, "
+        f"{s['pairs']['listed']} pairs of {s['pairs']['exhaustive']} exhaustive)"
+    )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(build_parser(), _body, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

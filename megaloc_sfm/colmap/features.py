@@ -1,0 +1,138 @@
+"""SIFT features with pycolmap: into a COLMAP database (mapping) or as arrays (queries)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+
+from ..errors import UserError
+from .options import camera_mode, extraction_options, reader_options
+
+logger = logging.getLogger(__name__)
+
+default_conf: dict[str, Any] = {
+    "max_image_size": 1600,  # long side SIFT sees, px (-1: full size)
+    "camera_mode": "auto",  # single | per_folder | per_image | auto (same size + EXIF = shared)
+    "camera_model": "SIMPLE_RADIAL",
+    "device": "auto",  # auto | cpu | cuda
+    "num_threads": -1,
+    # any pycolmap.FeatureExtractionOptions key, e.g. {sift: {max_num_features: 4096}}
+    "extraction": {},
+    "reader": {},  # any pycolmap.ImageReaderOptions key, e.g. {camera_params: "..."}
+}
+
+
+class FeatureError(UserError):
+    """SIFT extraction that could not run or gave nothing."""
+
+
+def device(name: str) -> pycolmap.Device:
+    """``auto``, ``cpu`` or ``cuda`` as a pycolmap.Device."""
+    try:
+        return getattr(pycolmap.Device, str(name).lower())
+    except AttributeError:
+        raise UserError(f"device must be auto, cpu or cuda; got {name!r}") from None
+
+
+def extract_database(
+    conf: Mapping[str, Any], image_dir: Path, database: Path, names: Sequence[str]
+) -> Path:
+    """Extract SIFT for ``names`` (relative to ``image_dir``) into ``database``.
+
+    Images already in the database keep their features (pycolmap skips them),
+    so the caller deletes a stale database first. Cameras follow
+    ``conf["camera_mode"]``: ``single`` shares one set of intrinsics.
+    """
+    opts = extraction_options(conf["max_image_size"], conf["num_threads"], conf["extraction"])
+    reader = reader_options(conf["camera_model"], conf["reader"])
+    check_shared_sizes(image_dir, names, str(conf["camera_mode"]).lower())
+    database.parent.mkdir(parents=True, exist_ok=True)
+    logger.info(
+        "SIFT on %d images (max size %s, camera mode %s)",
+        len(names),
+        conf["max_image_size"],
+        conf["camera_mode"],
+    )
+    pycolmap.extract_features(
+        database,
+        image_dir,
+        image_names=list(names),
+        camera_mode=camera_mode(conf["camera_mode"]),
+        reader_options=reader,
+        extraction_options=opts,
+        device=device(conf["device"]),
+    )
+    with pycolmap.Database.open(database) as db:
+        got = {im.name: db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()}
+    missing = [n for n in names if n not in got]
+    if missing:
+        shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
+        raise FeatureError(
+            f"pycolmap could not read {len(missing)} image(s) in {image_dir}: {shown} "
+            f"(see the pycolmap log in {database.parent})"
+        )
+    empty = [n for n, k in got.items() if k == 0]
+    if empty:
+        logger.warning("%d image(s) have no SIFT keypoints: %s", len(empty), ", ".join(empty[:5]))
+    return database
+
+
+def check_shared_sizes(image_dir: Path, names: Sequence[str], mode: str) -> None:
+    """Shared cameras (``single``, ``per_folder``) need images of one size per camera."""
+    if mode not in ("single", "per_folder"):
+        return
+    from PIL import Image
+
+    sizes: dict[str, dict[tuple[int, int], str]] = {}
+    for n in names:
+        group = "" if mode == "single" else n.rsplit("/", 1)[0] if "/" in n else "."
+        with Image.open(image_dir / n) as im:
+            sizes.setdefault(group, {}).setdefault(im.size, n)
+    for group, found in sizes.items():
+        if len(found) > 1:
+            shown = ", ".join(f"{w}x{h} ({n})" for (w, h), n in list(found.items())[:3])
+            where = "the images" if mode == "single" else f"folder {group!r}"
+            raise FeatureError(
+                f"camera_mode {mode} shares one camera, but {where} have {len(found)} sizes: "
+                f"{shown}; use --camera-mode per_image or auto"
+            )
+
+
+def extract_image(
+    path: Path, conf: Mapping[str, Any], extractor: Any | None = None
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """SIFT of one image file, in the original image's pixel coordinates.
+
+    Returns:
+        ``(xy, descriptors, (width, height))``: keypoints float64 ``[N, 2]``
+        (COLMAP convention, pixel centre at +0.5), descriptors uint8 ``[N, 128]``
+        as COLMAP stores them, and the original size.
+    """
+    bitmap = pycolmap.Bitmap.read(str(path), False)
+    if bitmap is None or bitmap.is_empty:
+        raise FeatureError(f"cannot read image {path}")
+    width, height = bitmap.width, bitmap.height
+    limit = int(conf["max_image_size"])
+    scale = 1.0
+    if 0 < limit < max(width, height):
+        scale = limit / max(width, height)
+        bitmap.rescale(max(1, round(width * scale)), max(1, round(height * scale)))
+    if extractor is None:
+        extractor = make_extractor(conf)
+    keypoints, descriptors = extractor.extract(bitmap)
+    xy = np.asarray(pycolmap.keypoints_to_matrix(keypoints), np.float64)[:, :2].reshape(-1, 2)
+    if scale != 1.0:
+        xy[:, 0] *= width / bitmap.width
+        xy[:, 1] *= height / bitmap.height
+    return xy, np.asarray(descriptors.data, np.uint8).reshape(-1, 128), (width, height)
+
+
+def make_extractor(conf: Mapping[str, Any]) -> Any:
+    """A reusable pycolmap SIFT extractor for :func:`extract_image`."""
+    opts = extraction_options(conf["max_image_size"], conf["num_threads"], conf["extraction"])
+    return pycolmap.FeatureExtractor.create(opts, device(conf["device"]))

@@ -1,0 +1,330 @@
+"""megaloc-localize: poses of query images in a pycolmap reference model.
+
+Per query: the top ``num`` registered reference images by MegaLoc, SIFT on the
+query, matches to the reference keypoints (COLMAP database), 2D-3D through the
+reference tracks, then pycolmap's LO-RANSAC absolute pose and its refinement.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from ..config import merge_conf
+from ..errors import UserError
+from . import features
+from .matching import match_sift
+from .queries import QueryCamera, camera_for_query, read_query_list
+from .reconstruction import read_model, registered_names
+from .retrieval_stages import descriptor_conf
+from .state import fingerprint
+
+logger = logging.getLogger(__name__)
+
+default_conf: dict[str, Any] = {
+    "num": 10,  # retrieved reference images per query
+    "descriptors": {"preset": "megaloc", "conf": {}},
+    # SIFT; max_image_size None: the reference megaloc-sfm run's setting (its config.yaml)
+    "features": {**features.default_conf, "max_image_size": None},
+    "max_ratio": 0.8,
+    "max_distance": 0.7,
+    "ransac_threshold": 12.0,  # px, LO-RANSAC inlier threshold
+    "min_inliers": 12,
+    "fallback": "none",  # none | top1 (the top-1 reference pose for failed queries)
+    "seed": 0,  # RANSAC random seed (-1: random)
+}
+
+REF_DESCRIPTORS = "global-feats-megaloc.h5"
+
+
+class LocalizationError(UserError):
+    """Missing reference data, or a reference model that does not match its database."""
+
+
+def find_reference_database(reference: Path, database: Path | None = None) -> Path:
+    """``database`` or ``database.db`` in the model folder or its parent (megaloc-sfm layout)."""
+    if database is not None:
+        if not Path(database).is_file():
+            raise LocalizationError(f"reference database not found: {database}")
+        return Path(database)
+    for cand in (reference / "database.db", reference.parent / "database.db"):
+        if cand.is_file():
+            return cand
+    raise LocalizationError(
+        f"no COLMAP database.db in {reference} or {reference.parent}: the reference SIFT "
+        "keypoints are needed; pass --reference-db (megaloc-sfm writes it beside sfm/)"
+    )
+
+
+def reference_descriptors_path(reference: Path) -> Path:
+    """The descriptor cache by the reference: megaloc-sfm's file if there, else in the model."""
+    beside = reference.parent / REF_DESCRIPTORS
+    return beside if beside.is_file() else reference / REF_DESCRIPTORS
+
+
+class LazyModel:
+    """MegaLoc loaded on first use only (nothing is loaded when every descriptor is cached)."""
+
+    def __init__(self, desc: Mapping[str, Any], weights: str | Path | None, model: Any | None):
+        self.desc, self.weights, self.model, self.info = desc, weights, model, None
+
+    def get(self) -> tuple[Any, Any]:
+        if self.model is None:
+            from .. import extract
+            from ..weights import load_megaloc
+
+            device = extract.pick_device(descriptor_conf(self.desc)["device"])
+            self.model, self.info = load_megaloc(self.weights, device=device)
+        return self.model, self.info
+
+
+def describe(
+    desc: Mapping[str, Any], image_dir: Path, names: Sequence[str], output: Path, model: LazyModel
+) -> tuple[list[str], np.ndarray]:
+    """MegaLoc descriptors of ``names`` (computed once, cached in ``output``): ``[N, D]``."""
+    from .. import extract
+    from ..io.h5 import list_names, read_descriptors
+
+    have = set(list_names(output)) if output.is_file() else set()
+    if not set(names) <= have:
+        net, info = model.get()
+        report = extract.run(
+            descriptor_conf(desc),
+            image_dir,
+            output,
+            image_list=list(names),
+            model=net,
+            weights_info=info,
+        )
+        if getattr(report, "failed", None):
+            raise LocalizationError(
+                f"MegaLoc failed on {len(report.failed)} image(s) in {image_dir}"
+            )
+    return read_descriptors(output, names)
+
+
+def retrieve(q: np.ndarray, db: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Top-``k`` database rows by inner product: ``(scores [Nq, k], indices [Nq, k])``."""
+    k = min(k, len(db))
+    sim = q @ db.T
+    idx = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(sim, idx, axis=1), idx
+
+
+class ReferenceIndex:
+    """Reference keypoints, descriptors and their 3D points, loaded per image on demand."""
+
+    def __init__(self, rec: pycolmap.Reconstruction, database: Path) -> None:
+        self.rec = rec
+        self.db = pycolmap.Database.open(database)
+        self.by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+        self._cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def get(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(descriptors uint8 [N, 128], point3D id per keypoint int64 [N], -1 for none)``."""
+        if name in self._cache:
+            return self._cache[name]
+        image = self.by_name[name]
+        db_image = self.db.read_image_with_name(name)
+        if db_image is None:
+            raise LocalizationError(f"reference image {name} is not in the reference database")
+        desc = np.asarray(self.db.read_descriptors(db_image.image_id).data, np.uint8)
+        if len(desc) != image.num_points2D():
+            raise LocalizationError(
+                f"reference image {name}: {len(desc)} keypoints in the database but "
+                f"{image.num_points2D()} in the model; use the database the model was built from"
+            )
+        ids = np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], np.int64)
+        self._cache[name] = (desc, ids)
+        return self._cache[name]
+
+    def close(self) -> None:
+        self.db.close()
+
+
+def localize_one(
+    conf: Mapping[str, Any],
+    xy: np.ndarray,
+    desc: np.ndarray,
+    qcam: QueryCamera,
+    retrieved: Sequence[str],
+    index: ReferenceIndex,
+) -> dict[str, Any]:
+    """Pose of one query from its SIFT ``xy [N, 2]``, ``desc [N, 128]`` and retrieved names."""
+    pairs: list[np.ndarray] = []
+    per_image = {}
+    for name in retrieved:
+        rdesc, ids = index.get(name)
+        m = match_sift(desc, rdesc, conf["max_ratio"], conf["max_distance"])
+        m = m[ids[m[:, 1]] >= 0]
+        per_image[name] = len(m)
+        pairs.append(np.stack([m[:, 0], ids[m[:, 1]]], 1))
+    # one correspondence per (query keypoint, 3D point): a track seen in several images counts once
+    both = np.unique(np.concatenate(pairs), axis=0) if pairs else np.zeros((0, 2), np.int64)
+    pts2d = xy[both[:, 0]]
+    ids = both[:, 1]
+    pts3d = np.array([index.rec.points3D[int(i)].xyz for i in ids], np.float64).reshape(-1, 3)
+    out: dict[str, Any] = {"matches_2d3d": len(ids), "matches_per_image": per_image}
+    camera = qcam.camera
+    if len(ids) < 4:
+        return {**out, "success": False, "inliers": 0, "reason": "fewer than 4 2D-3D matches"}
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.ransac.max_error = float(conf["ransac_threshold"])
+    est.ransac.random_seed = int(conf["seed"])
+    est.estimate_focal_length = qcam.estimate_focal
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    ref.refine_focal_length = qcam.refine_focal
+    ref.refine_extra_params = qcam.refine_focal
+    result = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)
+    if result is None:
+        return {**out, "success": False, "inliers": 0, "reason": "RANSAC found no pose"}
+    inliers = int(result["num_inliers"])
+    out["inliers"] = inliers
+    out["camera"] = {
+        "model": camera.model_name,
+        "width": camera.width,
+        "height": camera.height,
+        "params": [float(v) for v in camera.params],
+    }
+    if inliers < int(conf["min_inliers"]):
+        return {**out, "success": False, "reason": f"{inliers} inliers < {conf['min_inliers']}"}
+    return {**out, "success": True, "cam_from_world": result["cam_from_world"]}
+
+
+def main(
+    conf: Mapping[str, Any] | None,
+    reference: Path,
+    reference_images: Path,
+    queries: Path,
+    output: Path,
+    *,
+    query_images: Path | None = None,
+    reference_db: Path | None = None,
+    weights: str | Path | None = None,
+    model: Any | None = None,
+) -> Path:
+    """Localize ``queries`` (a folder, or an hloc query list) in ``reference``; returns ``output``.
+
+    Writes ``output`` (``name qw qx qy qz tx ty tz``, world to camera, localized
+    queries only) and ``<output stem>_log.json`` (every query: retrieved names,
+    inliers, success, intrinsics source).
+    """
+    from ..io.images import list_images
+    from .pose_eval import rotmat_to_quat, write_poses
+
+    conf = merge_conf(default_conf, conf)
+    if conf["fallback"] not in ("none", "top1"):
+        raise UserError(f"--fallback must be none or top1; got {conf['fallback']!r}")
+    reference, output = Path(reference), Path(output)
+    rec = read_model(reference)
+    db_path = find_reference_database(reference, reference_db)
+    feat = dict(conf["features"])
+    feat = _reference_features(reference, feat)
+    db_names = registered_names(rec)
+    if not db_names:
+        raise LocalizationError(f"the reference model {reference} has no registered image")
+
+    if Path(queries).is_file():
+        qlist = read_query_list(Path(queries))
+        qdir = Path(query_images) if query_images else Path(queries).parent
+        qnames = list(qlist)
+        list_images(qdir, qnames)  # checks the listed files exist
+    else:
+        qdir = Path(query_images) if query_images else Path(queries)
+        qnames = list_images(qdir)
+        qlist = {}
+
+    output.parent.mkdir(parents=True, exist_ok=True)
+    db_cache = reference_descriptors_path(reference)
+    net = LazyModel(conf["descriptors"], weights, model)
+    _, db_desc = describe(conf["descriptors"], reference_images, db_names, db_cache, net)
+    q_cache = output.with_name(output.stem + "-queries-" + REF_DESCRIPTORS)
+    _, q_desc = describe(conf["descriptors"], qdir, qnames, q_cache, net)
+    scores, idx = retrieve(q_desc, db_desc, int(conf["num"]))
+
+    index = ReferenceIndex(rec, db_path)
+    extractor = features.make_extractor(feat)
+    poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    log: dict[str, Any] = {}
+    try:
+        for qi, name in enumerate(tqdm(qnames, desc="localize", unit="query")):
+            retrieved = [db_names[j] for j in idx[qi]]
+            xy, desc, (w, h) = features.extract_image(qdir / name, feat, extractor)
+            qcam = camera_for_query(qdir / name, w, h, qlist.get(name), rec)
+            res = localize_one(conf, xy, desc, qcam, retrieved, index)
+            entry = {
+                "retrieved": retrieved,
+                "scores": [round(float(s), 5) for s in scores[qi]],
+                "intrinsics": qcam.source,
+                "keypoints": len(xy),
+                **{k: v for k, v in res.items() if k != "cam_from_world"},
+                "fallback": False,
+            }
+            logger.info(
+                "%s: intrinsics from %s, %s inliers, %s",
+                name,
+                qcam.source,
+                entry.get("inliers", 0),
+                "ok" if res["success"] else "failed",
+            )
+            pose = res.get("cam_from_world")
+            if pose is None and conf["fallback"] == "top1":
+                pose = index.by_name[retrieved[0]].cam_from_world()
+                entry["fallback"] = True
+            if pose is not None:
+                R = np.asarray(pose.rotation.matrix())
+                poses[name] = (rotmat_to_quat(R), np.asarray(pose.translation, np.float64))
+            log[name] = entry
+    finally:
+        index.close()
+
+    write_poses(output, poses)
+    failed = sorted(n for n, e in log.items() if not e["success"])
+    summary = {
+        "queries": len(qnames),
+        "localized": len(qnames) - len(failed),
+        "failed": failed,
+        "fallback": conf["fallback"],
+        "reference": str(reference),
+        "conf_key": fingerprint(conf),
+    }
+    _write_json({"summary": summary, "queries": log}, log_path(output))
+    logger.info(
+        "localized %d of %d queries; poses in %s", summary["localized"], len(qnames), output
+    )
+    if failed:
+        logger.warning("not localized: %s", ", ".join(failed[:10]))
+    return output
+
+
+def log_path(output: Path) -> Path:
+    """``poses.txt`` -> ``poses_log.json``."""
+    return output.with_name(output.stem + "_log.json")
+
+
+def _reference_features(reference: Path, feat: dict[str, Any]) -> dict[str, Any]:
+    """Use the SIFT settings the reference was built with (its megaloc-sfm config.yaml)."""
+    from ..config import load_yaml
+
+    cfg = reference.parent / "config.yaml"
+    if feat.get("max_image_size") in (None, "reference") and cfg.is_file():
+        ref_feat = load_yaml(cfg).get("features", {})
+        feat["max_image_size"] = ref_feat.get("max_image_size", 1600)
+        feat["extraction"] = ref_feat.get("extraction", feat["extraction"])
+    if feat.get("max_image_size") in (None, "reference"):
+        feat["max_image_size"] = 1600
+    return feat
+
+
+def _write_json(data: Mapping[str, Any], path: Path) -> None:
+    import json
+
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(path)

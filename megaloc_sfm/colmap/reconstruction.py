@@ -1,0 +1,106 @@
+"""Mapping with pycolmap (incremental or global) and the statistics of the result."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+
+from ..errors import UserError
+from .options import mapper_options
+
+logger = logging.getLogger(__name__)
+
+default_conf: dict[str, Any] = {
+    "mapper": "incremental",  # incremental | global
+    "num_threads": -1,
+    "seed": 0,  # pycolmap random seed (-1: random)
+    "incremental": {},  # any pycolmap.IncrementalPipelineOptions key
+    "global": {},  # any pycolmap.GlobalPipelineOptions key
+}
+
+
+class MappingError(UserError):
+    """Mapping that produced no model, or too few registered images."""
+
+
+def run_mapping(
+    conf: Mapping[str, Any], database: Path, image_dir: Path, work_dir: Path
+) -> dict[int, pycolmap.Reconstruction]:
+    """Run the mapper on ``database``; pycolmap writes its models under ``work_dir``."""
+    mapper = conf["mapper"]
+    opts = mapper_options(mapper, conf["num_threads"], conf.get(mapper), conf["seed"])
+    if conf["seed"] >= 0:
+        pycolmap.set_random_seed(int(conf["seed"]))
+    work_dir.mkdir(parents=True, exist_ok=True)
+    logger.info("%s mapping of %s", mapper, database)
+    if mapper == "incremental":
+        models = pycolmap.incremental_mapping(database, image_dir, work_dir, opts)
+    else:
+        models = pycolmap.global_mapping(database, image_dir, work_dir, opts)
+    return dict(models)
+
+
+def save_models(models: Mapping[int, pycolmap.Reconstruction], sfm_dir: Path) -> list[int]:
+    """Write the largest model in ``sfm_dir`` and the others in ``sfm_dir/models/N``.
+
+    Returns the registered-image counts in the order written (largest first).
+    Previous model files in ``sfm_dir`` are replaced.
+    """
+    ordered = sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+    sfm_dir.mkdir(parents=True, exist_ok=True)
+    for stale in ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin"):
+        (sfm_dir / stale).unlink(missing_ok=True)
+    if (sfm_dir / "models").exists():
+        shutil.rmtree(sfm_dir / "models")
+    counts = []
+    for i, rec in enumerate(ordered):
+        out = sfm_dir if i == 0 else sfm_dir / "models" / str(i)
+        out.mkdir(parents=True, exist_ok=True)
+        rec.write_binary(str(out))
+        counts.append(rec.num_reg_images())
+    return counts
+
+
+def model_stats(rec: pycolmap.Reconstruction, num_images: int | None = None) -> dict[str, Any]:
+    """Registered images, points, mean track length and mean reprojection error (px)."""
+    stats: dict[str, Any] = {
+        "registered": int(rec.num_reg_images()),
+        "points": int(rec.num_points3D()),
+        "observations": int(rec.compute_num_observations()),
+        "mean_track_length": float(rec.compute_mean_track_length()),
+        "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
+        "cameras": int(rec.num_cameras()),
+    }
+    if num_images is not None:
+        stats["total"] = int(num_images)
+    return stats
+
+
+def registered_names(rec: pycolmap.Reconstruction) -> list[str]:
+    return sorted(im.name for im in rec.images.values() if im.has_pose)
+
+
+def camera_centers(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    """World position ``[3]`` of each registered image, by name."""
+    return {
+        im.name: np.asarray(im.projection_center(), np.float64)
+        for im in rec.images.values()
+        if im.has_pose
+    }
+
+
+def read_model(path: Path) -> pycolmap.Reconstruction:
+    """Read a COLMAP model folder (binary or text), with an error that names it."""
+    path = Path(path)
+    if not any((path / f).is_file() for f in ("images.bin", "images.txt")):
+        raise UserError(f"no COLMAP model in {path} (expected images.bin, cameras.bin, ...)")
+    try:
+        return pycolmap.Reconstruction(str(path))
+    except Exception as err:  # pycolmap raises plain RuntimeError/ValueError
+        raise UserError(f"cannot read the COLMAP model in {path}: {err}") from err

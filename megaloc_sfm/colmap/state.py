@@ -1,0 +1,72 @@
+"""Which stages are done: input fingerprints in a small JSON file beside the outputs.
+
+A stage is skipped when its outputs exist and its fingerprint (a hash of the
+stage settings and of every input file's name, size and mtime) equals the one
+recorded when it last finished. A stage that reruns makes the later ones rerun,
+because their inputs (its outputs) change.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+STATE_NAME = "stages.json"
+
+
+def file_signature(path: Path) -> list[Any]:
+    """``[name, size, mtime_ns]`` of a file, or ``[name, None, None]`` when it is missing."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return [str(path), None, None]
+    return [str(path), st.st_size, st.st_mtime_ns]
+
+
+def fingerprint(conf: Mapping[str, Any], files: Iterable[Path] = ()) -> str:
+    """SHA-1 of the settings (JSON, sorted keys) and the signatures of ``files``."""
+    blob = json.dumps(
+        {"conf": conf, "files": [file_signature(Path(f)) for f in files]},
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha1(blob.encode()).hexdigest()
+
+
+class StageState:
+    """The ``stages.json`` record of finished stages in one output folder."""
+
+    def __init__(self, folder: Path) -> None:
+        self.path = Path(folder) / STATE_NAME
+        self.data: dict[str, dict[str, Any]] = {}
+        if self.path.is_file():
+            try:
+                self.data = json.loads(self.path.read_text())
+            except (OSError, json.JSONDecodeError):
+                logger.warning("ignoring unreadable %s; every stage will rerun", self.path)
+                self.data = {}
+
+    def is_done(self, stage: str, key: str, outputs: Iterable[Path]) -> bool:
+        """True when ``stage`` finished with fingerprint ``key`` and its outputs still exist."""
+        entry = self.data.get(stage)
+        return bool(entry and entry.get("key") == key and all(Path(p).exists() for p in outputs))
+
+    def mark(self, stage: str, key: str, **info: Any) -> None:
+        """Record that ``stage`` finished (written at once, atomically)."""
+        self.data[stage] = {"key": key, **info}
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text(json.dumps(self.data, indent=2, sort_keys=True))
+        tmp.replace(self.path)
+
+    def forget(self, stage: str) -> None:
+        """Drop the record of ``stage`` (before rerunning it)."""
+        if self.data.pop(stage, None) is not None:
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text(json.dumps(self.data, indent=2, sort_keys=True))
+            tmp.replace(self.path)

@@ -1,0 +1,177 @@
+"""Stage skipping, reruns on changed inputs, explicit failures (4 small Sacre Coeur photos)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from megaloc_sfm.cli import sfm as sfm_cli
+from megaloc_sfm.colmap.state import StageState, fingerprint
+
+NAMES = [
+    "02928139_3448003521.jpg",
+    "10265353_3838484249.jpg",
+    "71295362_4051449754.jpg",
+    "93341989_396310999.jpg",
+]
+
+
+@pytest.fixture(scope="module")
+def small_images(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
+    """Copies (not links: the tests touch them) of four photos."""
+    d = tmp_path_factory.mktemp("small_images")
+    for n in NAMES:
+        (d / n).write_bytes((data_dir / "sacre_coeur" / n).read_bytes())
+    return d
+
+
+def _run(images: Path, out: Path, *extra: str) -> int:
+    return sfm_cli.main(
+        [
+            "--images",
+            str(images),
+            "--outputs",
+            str(out),
+            "--retrieval",
+            "exhaustive",
+            "--max-image-size",
+            "800",
+            "--threads",
+            "2",
+            "--min-registered",
+            "3",
+            *extra,
+        ]
+    )
+
+
+def _summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_fingerprint_follows_conf_and_files(tmp_path: Path) -> None:
+    f = tmp_path / "a.txt"
+    f.write_text("x")
+    k = fingerprint({"a": 1}, [f])
+    assert k == fingerprint({"a": 1}, [f])
+    assert k != fingerprint({"a": 2}, [f])
+    f.write_text("xy")
+    assert k != fingerprint({"a": 1}, [f])
+    st = StageState(tmp_path)
+    st.mark("s", "k1", info={"n": 1})
+    assert StageState(tmp_path).is_done("s", "k1", [f])
+    assert not StageState(tmp_path).is_done("s", "k2", [f])
+    assert not StageState(tmp_path).is_done("s", "k1", [tmp_path / "gone"])
+
+
+def test_resume_and_reruns(small_images: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    assert _run(small_images, out) == 0
+    first = _summary(out)
+    assert first["registered"] == 4 and first["skipped"] == []
+    assert first["pairs"]["listed"] == first["pairs"]["exhaustive"] == 6
+
+    assert _run(small_images, out) == 0
+    assert _summary(out)["skipped"] == ["pairs", "features", "matching", "mapping"]
+    assert _run(small_images, out, "--threads", "1") == 0  # speed only: nothing reruns
+    assert _summary(out)["skipped"] == ["pairs", "features", "matching", "mapping"]
+
+    # another mapper option: only mapping reruns
+    assert _run(small_images, out, "--set", "mapping.incremental.extract_colors=false") == 0
+    assert _summary(out)["skipped"] == ["pairs", "features", "matching"]
+
+    # a changed image file (mtime/size): SIFT and everything after it rerun
+    img = small_images / NAMES[0]
+    st = img.stat()
+    os.utime(img, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert _run(small_images, out, "--set", "mapping.incremental.extract_colors=false") == 0
+    assert _summary(out)["skipped"] == ["pairs"]
+
+    # other matching options: matching and mapping rerun, on the same database
+    assert (
+        _run(
+            small_images,
+            out,
+            "--set",
+            "mapping.incremental.extract_colors=false",
+            "matching.matching.max_num_matches=30000",
+        )
+        == 0
+    )
+    s = _summary(out)
+    assert s["skipped"] == ["pairs", "features"]
+    assert s["registered"] == 4 and s["pairs"]["matched"] == 6
+
+
+def test_too_few_registered_fails_and_keeps_outputs(
+    small_images: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    assert _run(small_images, out, "--min-registered", "5") == 1
+    err = capsys.readouterr().err
+    assert "fewer than --min-registered 5" in err and "Traceback" not in err
+    assert (out / "sfm" / "images.bin").is_file() and (out / "database.db").is_file()
+    assert _summary(out)["registered"] == 4
+    # a too-strict verification leaves no model at all: exit 1, a clear message, files kept
+    assert _run(small_images, out, "--set", "matching.verification.min_num_inliers=100000") == 1
+    err = capsys.readouterr().err
+    assert "no model could be built" in err
+    assert (out / "database.db").is_file() and _summary(out)["registered"] == 0
+
+
+def test_foreign_outputs_are_not_replaced(small_images: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "database.db").write_bytes(b"the user's own database")
+    assert _run(small_images, out) == 1
+    assert "--overwrite" in capsys.readouterr().err
+    assert (out / "database.db").read_bytes() == b"the user's own database"
+    assert _run(small_images, out, "--overwrite") == 0
+    assert _summary(out)["registered"] == 4
+
+
+@pytest.mark.parametrize(("mode", "cameras"), [("single", 1), ("per_image", 3)])
+def test_camera_modes(data_dir: Path, tmp_path: Path, mode: str, cameras: int) -> None:
+    import pycolmap
+
+    from megaloc_sfm.colmap import features
+    from megaloc_sfm.config import merge_conf
+
+    conf = merge_conf(
+        features.default_conf, {"camera_mode": mode, "max_image_size": 200, "num_threads": 2}
+    )
+    lund = data_dir / "lund" / "images"
+    names = sorted(p.name for p in lund.iterdir())[:3]  # all 1024x768
+    db = features.extract_database(conf, lund, tmp_path / "database.db", names)
+    with pycolmap.Database.open(db) as d:
+        assert d.num_cameras() == cameras and d.num_images() == 3
+        assert all(d.num_keypoints_for_image(im.image_id) > 50 for im in d.read_all_images())
+
+
+def test_single_camera_needs_one_size(small_images: Path, tmp_path: Path) -> None:
+    from megaloc_sfm.colmap import features
+    from megaloc_sfm.config import merge_conf
+
+    conf = merge_conf(features.default_conf, {"camera_mode": "single"})
+    with pytest.raises(features.FeatureError, match="per_image"):
+        features.extract_database(conf, small_images, tmp_path / "database.db", NAMES)
+    assert not (tmp_path / "database.db").exists()
+
+
+def test_missing_weights_exit_2(small_images: Path, tmp_path: Path, capsys) -> None:
+    rc = sfm_cli.main(
+        [
+            "--images",
+            str(small_images),
+            "--outputs",
+            str(tmp_path / "o"),
+            "--weights",
+            str(tmp_path / "nowhere.safetensors"),
+        ]
+    )
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "nowhere.safetensors" in err and "MEGALOC_WEIGHTS" in err

@@ -1,0 +1,280 @@
+"""megaloc-sfm and megaloc-localize end to end on the bundled Sacre Coeur photos.
+
+The models are built once per module (SIFT at 800 px, MegaLoc descriptors at
+224 px with the fill-rule weights) and shared by the tests.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from megaloc_sfm.cli import localize as localize_cli
+from megaloc_sfm.cli import sfm as sfm_cli
+from megaloc_sfm.colmap import localize, pose_eval, reconstruction
+from megaloc_sfm.io.pairs import read_pairs
+
+# two photos whose removal leaves a well-constrained 8-image reference
+QUERIES = ("02928139_3448003521.jpg", "10265353_3838484249.jpg")
+COMMON = [
+    "--max-image-size",
+    "800",
+    "--threads",
+    "2",
+    "--set",
+    "descriptors.preset=megaloc-max224",
+    "mapping.seed=0",
+]
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory: pytest.TempPathFactory, data_dir: Path, fill_rule_weights: Path):
+    """megaloc-sfm on all 10 photos with 5 MegaLoc pairs per image."""
+    out = tmp_path_factory.mktemp("sacre_coeur_sfm")
+    argv = [
+        "--images",
+        str(data_dir / "sacre_coeur"),
+        "--outputs",
+        str(out),
+        "--num",
+        "5",
+        "--weights",
+        str(fill_rule_weights),
+        *COMMON,
+    ]
+    rc = sfm_cli.main(argv)
+    return rc, out, argv
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
+    """An 8-image reference (exhaustive pairs: MegaLoc would pick all 7 others anyway)."""
+    out = tmp_path_factory.mktemp("sacre_coeur_ref")
+    names = sorted(p.name for p in (data_dir / "sacre_coeur").glob("*.jpg"))
+    (out.parent / "ref8.txt").write_text("\n".join(n for n in names if n not in QUERIES) + "\n")
+    rc = sfm_cli.main(
+        [
+            "--images",
+            str(data_dir / "sacre_coeur"),
+            "--outputs",
+            str(out),
+            "--image-list",
+            str(out.parent / "ref8.txt"),
+            "--retrieval",
+            "exhaustive",
+            *COMMON,
+        ]
+    )
+    assert rc == 0
+    return out
+
+
+def test_registers_all_ten(full_run) -> None:
+    rc, out, _ = full_run
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["registered"] == s["images"] == 10 and s["unregistered"] == []
+    assert s["mean_reprojection_error"] < 1.5
+    assert s["points"] > 300 and s["mean_track_length"] > 2.5
+    assert s["pairs"]["exhaustive"] == 45
+    assert 25 <= s["pairs"]["listed"] < 45  # 10 x 5 retrieved, made unique
+    assert set(s["seconds"]) == {"descriptors", "pairs", "features", "matching", "mapping"}
+    for name in (
+        "global-feats-megaloc.h5",
+        "pairs-megaloc.txt",
+        "database.db",
+        "config.yaml",
+        "sfm/cameras.bin",
+        "sfm/images.bin",
+        "sfm/points3D.bin",
+        s["plot"],
+        s["pycolmap_log"],
+    ):
+        assert (out / name).is_file(), name
+    assert "Feature extraction" in (out / s["pycolmap_log"]).read_text()
+    rec = reconstruction.read_model(out / "sfm")
+    assert rec.num_reg_images() == 10
+    assert abs(rec.compute_mean_reprojection_error() - s["mean_reprojection_error"]) < 1e-6
+
+
+def test_exactly_the_listed_pairs_are_matched(full_run) -> None:
+    _, out, _ = full_run
+    pairs = read_pairs(out / "pairs-megaloc.txt")
+    assert len({frozenset(p) for p in pairs}) == len(pairs)  # unique
+    with pycolmap.Database.open(out / "database.db") as db:
+        ids = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, _ = db.read_two_view_geometries()
+        verified = set()
+        for pid in pair_ids:
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            verified.add(frozenset((ids[a], ids[b])))
+        assert db.num_matched_image_pairs() == len(pairs)
+    assert verified <= {frozenset(p) for p in pairs}
+    s = json.loads((out / "summary.json").read_text())
+    assert s["pairs"]["matched"] == len(pairs)
+
+
+def test_rerun_skips_every_stage(full_run) -> None:
+    _rc, out, argv = full_run
+    before = (out / "sfm" / "images.bin").stat().st_mtime_ns
+    assert sfm_cli.main(argv) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["skipped"] == ["descriptors", "pairs", "features", "matching", "mapping"]
+    assert set(s["seconds"].values()) == {0.0} and s["seconds_when_built"]["features"] > 0
+    assert (out / "sfm" / "images.bin").stat().st_mtime_ns == before
+    assert s["registered"] == 10
+
+
+def _spread(centres: np.ndarray) -> float:
+    """RMS distance of camera centres ``[N, 3]`` to their mean."""
+    return float(np.sqrt(((centres - centres.mean(0)) ** 2).sum(1).mean()))
+
+
+def test_localize_two_held_out_photos(
+    full_run, reference: Path, data_dir: Path, fill_rule_weights: Path, tmp_path: Path
+) -> None:
+    _, full_out, _ = full_run
+    qdir = tmp_path / "queries"
+    qdir.mkdir()
+    for n in QUERIES:
+        (qdir / n).symlink_to(data_dir / "sacre_coeur" / n)
+    poses_path = tmp_path / "loc" / "poses.txt"
+    rc = localize_cli.main(
+        [
+            "--reference",
+            str(reference / "sfm"),
+            "--reference-images",
+            str(data_dir / "sacre_coeur"),
+            "--queries",
+            str(qdir),
+            "--output",
+            str(poses_path),
+            "--num",
+            "4",
+            "--weights",
+            str(fill_rule_weights),
+            "--set",
+            "descriptors.preset=megaloc-max224",
+        ]
+    )
+    assert rc == 0
+    log = json.loads(localize.log_path(poses_path).read_text())
+    assert log["summary"]["localized"] == 2 and log["summary"]["failed"] == []
+    for n in QUERIES:
+        entry = log["queries"][n]
+        assert entry["success"] and entry["inliers"] >= 50 and len(entry["retrieved"]) == 4
+        assert entry["intrinsics"] in ("exif", "default") or entry["intrinsics"].startswith("ref")
+    assert (reference / "global-feats-megaloc.h5").is_file() or (
+        reference / "sfm" / "global-feats-megaloc.h5"
+    ).is_file()  # cached next to the reference
+
+    full = reconstruction.read_model(full_out / "sfm")
+    ref = reconstruction.read_model(reference / "sfm")
+    full_centres = reconstruction.camera_centers(full)
+    ref_names = reconstruction.registered_names(ref)
+    assert len(ref_names) == 8
+    spread = _spread(np.stack([full_centres[n] for n in ref_names]))
+    sim = pycolmap.align_reconstructions_via_proj_centers(ref, full, 0.05 * spread)
+    assert sim is not None
+    R, t = np.asarray(sim.rotation.matrix()), np.asarray(sim.translation)
+    estimates = {
+        n: pose_eval.transform_pose(p, sim.scale, R, t)
+        for n, p in pose_eval.read_poses(poses_path).items()
+    }
+    by_name = {im.name: im for im in full.images.values()}
+    for n in QUERIES:
+        cam = by_name[n].cam_from_world()
+        gt = (
+            pose_eval.rotmat_to_quat(np.asarray(cam.rotation.matrix())),
+            np.asarray(cam.translation),
+        )
+        dt, dr = pose_eval.pose_error(estimates[n], gt)
+        print(f"{n}: centre error {dt / spread:.2%} of the spread, rotation error {dr:.2f} deg")
+        assert dr < 2.0, (n, dr)
+        assert dt < 0.05 * spread, (n, dt, spread)
+
+    # an hloc query list with the intrinsics of the 10-image model, names relative to its folder
+    qlist = tmp_path / "lists" / "queries_with_intrinsics.txt"
+    qlist.parent.mkdir()
+    lines = []
+    for n in QUERIES:
+        cam = full.cameras[by_name[n].camera_id]
+        params = " ".join(f"{v:.6f}" for v in cam.params)
+        lines.append(f"sacre_coeur/{n} {cam.model_name} {cam.width} {cam.height} {params}\n")
+    qlist.write_text("".join(lines))
+    listed = tmp_path / "loc" / "poses_list.txt"
+    rc = localize_cli.main(
+        ["--reference", str(reference / "sfm"), "--reference-images",
+         str(data_dir / "sacre_coeur"), "--queries", str(qlist), "--query-images", str(data_dir),
+         "--output", str(listed), "--num", "4", "--weights", str(fill_rule_weights),
+         "--set", "descriptors.preset=megaloc-max224"]
+    )  # fmt: skip
+    assert rc == 0
+    log = json.loads(localize.log_path(listed).read_text())["queries"]
+    assert [log[f"sacre_coeur/{n}"]["intrinsics"] for n in QUERIES] == ["list", "list"]
+    assert all(e["success"] for e in log.values())
+    for n in QUERIES:  # as given, not refined
+        given = [float(v) for v in lines[QUERIES.index(n)].split()[4:]]
+        assert np.allclose(log[f"sacre_coeur/{n}"]["camera"]["params"], given, atol=1e-5)
+
+    # --evaluate on the aligned poses: both within 5% of the spread and 2 degrees
+    gt_path = tmp_path / "gt.txt"
+    aligned = tmp_path / "aligned.txt"
+    pose_eval.write_poses(aligned, estimates)
+    pose_eval.write_poses(
+        gt_path,
+        {
+            n: (
+                pose_eval.rotmat_to_quat(np.asarray(by_name[n].cam_from_world().rotation.matrix())),
+                np.asarray(by_name[n].cam_from_world().translation),
+            )
+            for n in QUERIES
+        },
+    )
+    assert localize_cli.main(["--output", str(aligned), "--evaluate", str(gt_path)]) == 0
+    res = json.loads((tmp_path / "aligned_eval.json").read_text())
+    assert res["localized"] == 2 and res["median_rotation_error_deg"] < 2.0
+
+
+def test_unlocalizable_query_is_listed_not_guessed(
+    reference: Path, data_dir: Path, fill_rule_weights: Path, tmp_path: Path
+) -> None:
+    from PIL import Image
+
+    qdir = tmp_path / "q"
+    qdir.mkdir()
+    rng = np.random.default_rng(0)
+    Image.fromarray(rng.integers(0, 255, (300, 400, 3), dtype=np.uint8)).save(qdir / "noise.png")
+    args = [
+        "--reference",
+        str(reference / "sfm"),
+        "--reference-images",
+        str(data_dir / "sacre_coeur"),
+        "--queries",
+        str(qdir),
+        "--num",
+        "2",
+        "--weights",
+        str(fill_rule_weights),
+        "--set",
+        "descriptors.preset=megaloc-max224",
+    ]
+    out = tmp_path / "poses.txt"
+    assert localize_cli.main([*args, "--output", str(out)]) == 0
+    assert out.read_text() == ""
+    log = json.loads(localize.log_path(out).read_text())
+    assert log["summary"]["failed"] == ["noise.png"]
+    assert log["queries"]["noise.png"]["success"] is False
+    assert log["queries"]["noise.png"]["intrinsics"] == "default"
+    out2 = tmp_path / "poses_top1.txt"
+    assert localize_cli.main([*args, "--output", str(out2), "--fallback", "top1"]) == 0
+    top1 = json.loads(localize.log_path(out2).read_text())["queries"]["noise.png"]
+    assert top1["fallback"] is True and top1["success"] is False
+    ref = reconstruction.read_model(reference / "sfm")
+    im = next(i for i in ref.images.values() if i.name == top1["retrieved"][0])
+    ((_q, tr),) = pose_eval.read_poses(out2).values()
+    assert np.allclose(tr, np.asarray(im.cam_from_world().translation), atol=1e-6)
