@@ -45,7 +45,13 @@ from .extract_env import (
     pick_device,
     shard_from_env,
 )
-from .extract_io import DescriptorWriter, check_compatible, remove_outputs, shard_path
+from .extract_io import (
+    DescriptorWriter,
+    check_compatible,
+    release_inherited_locks,
+    remove_outputs,
+    shard_path,
+)
 from .io.h5 import list_names, read_attrs
 from .io.images import ImageReadError, list_images, read_image
 from .models.megaloc import IMAGENET_MEAN, IMAGENET_STD, PATCH
@@ -236,6 +242,9 @@ class ImageDataset(torch.utils.data.Dataset):
 
 def _worker_init(_: int) -> None:
     torch.set_num_threads(1)
+    # A forked worker shares the writer's lock; drop it so that a killed run's orphaned
+    # workers cannot keep the next run out.
+    release_inherited_locks()
 
 
 def run(

@@ -298,11 +298,26 @@ class DescriptorWriter:
                 "it to finish or choose another --output"
             ) from err
         self._lock = f
+        _HELD_LOCKS.add(f.fileno())
 
     def _release_lock(self) -> None:
         if self._lock is not None:
+            _HELD_LOCKS.discard(self._lock.fileno())
             self._lock.close()
             self._lock = None
+
+
+# File descriptors of the locks this process holds. A flock is shared with forked children
+# (DataLoader workers); they call release_inherited_locks() so that only the writer holds it.
+_HELD_LOCKS: set[int] = set()
+
+
+def release_inherited_locks() -> None:
+    """In a forked child: close the inherited lock descriptors (the parent keeps its lock)."""
+    for fd in list(_HELD_LOCKS):
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _HELD_LOCKS.clear()
 
 
 def remove_outputs(output: Path) -> None:
