@@ -91,7 +91,8 @@ def _from_hub() -> WeightsInfo:
         if isinstance(cached, str):  # already downloaded: no network round trip
             path = Path(cached)
         else:
-            logger.info("downloading %s/%s from the Hugging Face hub", HUB_REPO, HUB_FILE)
+            if not offline:
+                logger.info("downloading %s/%s from the Hugging Face hub", HUB_REPO, HUB_FILE)
             path = Path(hf_hub_download(HUB_REPO, HUB_FILE, local_files_only=offline))
     except Exception as err:  # the hub raises many types: offline, DNS, HTTP, missing cache
         mode = "the local Hugging Face cache (HF_HUB_OFFLINE is set)" if offline else "the hub"

@@ -24,13 +24,23 @@ def add_common_args(parser: argparse.ArgumentParser, weights: bool = True) -> No
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
+# Libraries that log chatter at INFO/DEBUG (faiss's loader lists the CPU variants it tried).
+QUIET_LOGGERS = ("faiss", "h5py", "PIL", "matplotlib", "urllib3", "httpx", "filelock", "fsspec")
+
+
 def setup_logging(verbose: bool = False) -> None:
-    """The only place that configures log handlers (library code never does)."""
+    """The only place that configures log handlers (library code never does).
+
+    Our own loggers log at INFO (DEBUG with ``-v``); third-party ones at WARNING
+    (INFO with ``-v``), so that their chatter does not read like failures.
+    """
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
         format="[%(asctime)s %(name)s %(levelname)s] %(message)s",
         datefmt="%H:%M:%S",
     )
+    for name in QUIET_LOGGERS:
+        logging.getLogger(name).setLevel(logging.INFO if verbose else logging.WARNING)
 
 
 def run(

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pycolmap
+import torch
 from tqdm import tqdm
 
 from ..config import merge_conf
@@ -111,10 +112,10 @@ def describe(
 
 def retrieve(q: np.ndarray, db: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Top-``k`` database rows by inner product: ``(scores [Nq, k], indices [Nq, k])``."""
-    k = min(k, len(db))
-    sim = q @ db.T
-    idx = np.argsort(-sim, axis=1, kind="stable")[:, :k]
-    return np.take_along_axis(sim, idx, axis=1), idx
+    from ..retrieval import topk
+
+    scores, idx = topk(torch.from_numpy(q), torch.from_numpy(db), k)
+    return scores.numpy(), idx.numpy()
 
 
 class ReferenceIndex:
