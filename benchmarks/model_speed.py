@@ -116,13 +116,19 @@ def main() -> None:
     machine = (
         torch.cuda.get_device_name() if args.device == "cuda" else platform.processor() or "CPU"
     )
-    print(f"MegaLoc {args.size}x{args.size} on {args.device} ({machine}, "
-          f"{torch.get_num_threads()} threads), torch {torch.__version__}, {date.today()}")
-    print(f"{'batch':>5} {'variant':<12} {'img/s':>8} {'peak MB':>8} {'x naive':>8} "
-          f"{'max|diff|':>10} {'min cos':>9}")
+    print(
+        f"MegaLoc {args.size}x{args.size} on {args.device} ({machine}, "
+        f"{torch.get_num_threads()} threads), torch {torch.__version__}, {date.today()}"
+    )
+    print(
+        f"{'batch':>5} {'variant':<12} {'img/s':>8} {'peak MB':>8} {'x naive':>8} "
+        f"{'max|diff|':>10} {'min cos':>9}"
+    )
     for r in rows:
-        print(f"{r['batch']:>5} {r['variant']:<12} {r['images_per_s']:>8.2f} {r['peak_mb']:>8.0f} "
-              f"{r['speedup_vs_naive_fp32']:>8.2f} {r['max_abs_diff']:>10.2e} {r['min_cosine']:>9.5f}")
+        print(
+            f"{r['batch']:>5} {r['variant']:<12} {r['images_per_s']:>8.2f} {r['peak_mb']:>8.0f} "
+            f"{r['speedup_vs_naive_fp32']:>8.2f} {r['max_abs_diff']:>10.2e} {r['min_cosine']:>9.5f}"
+        )
     if args.json:
         meta = {"device": args.device, "machine": machine, "date": str(date.today())}
         with open(args.json, "w") as fd:
