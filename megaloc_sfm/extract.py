@@ -41,18 +41,22 @@ from .extract_env import (
     PRECISIONS,
     ExtractError,
     autocast_for,
+    check_output,
     file_attrs,
+    fingerprint,
     pick_device,
     shard_from_env,
 )
 from .extract_io import (
+    HINT,
     DescriptorWriter,
     check_compatible,
+    precheck,
     release_inherited_locks,
     remove_outputs,
     shard_path,
 )
-from .io.h5 import list_names, read_attrs
+from .io.h5 import list_names, read_attrs, read_fingerprints
 from .io.images import ImageReadError, list_images, read_image
 from .models.megaloc import IMAGENET_MEAN, IMAGENET_STD, PATCH
 
@@ -72,6 +76,8 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 MIN_PATCHES = 65  # SALAD's minimum (the model raises ValueError below it)
+MIN_SIDE = 9 * PATCH  # 126: the smallest square side (9x9 = 81 patches) and long side accepted
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 
 default_conf: dict[str, Any] = {
     "output": "global-feats-megaloc",
@@ -122,12 +128,17 @@ confs: dict[str, dict[str, Any]] = {
 
 @dataclass
 class ExtractReport:
-    """What one run did. ``extracted``/``skipped`` are names; ``failed`` maps name -> reason."""
+    """What one run did. ``extracted``/``skipped`` are names; ``failed`` maps name -> reason.
+
+    ``changed``: names that were in the file but whose image file changed since
+    (size or modification time); they are extracted again (and in ``extracted``).
+    """
 
     output: Path
     extracted: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
+    changed: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -159,13 +170,25 @@ def validate(conf: Mapping[str, Any]) -> None:
     p = conf["preprocessing"]
     if p["resize"] is not None and p["resize_max"] is not None:
         raise ConfigError("set either preprocessing.resize or preprocessing.resize_max, not both")
+    # resize_max only shrinks: the network input of a square image has at most
+    # (resize_max / 14)^2 patches, so both settings need a side of at least 126.
+    where = {
+        "resize": "the side of the square preset megaloc-{v}",
+        "resize_max": "--resize-max {v}, the long side of the preset megaloc-max{v}",
+    }
     for key in ("resize", "resize_max"):
         v = p[key]
-        if v is not None and (not isinstance(v, int) or v < PATCH):
-            raise ConfigError(f"preprocessing.{key} must be an integer >= {PATCH}, got {v!r}")
-    if p["resize"] is not None and (round(p["resize"] / PATCH) ** 2) < MIN_PATCHES:
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int) or v < MIN_SIDE:
+            raise ConfigError(
+                f"preprocessing.{key}={v!r} ({where[key].format(v=v)}) is not usable: MegaLoc "
+                f"needs an integer of at least {MIN_SIDE} (9 patches of {PATCH} pixels)"
+            )
+    dev = conf.get("device", "auto")
+    if not isinstance(dev, str) or not _DEVICE.fullmatch(dev):
         raise ConfigError(
-            f"preprocessing.resize={p['resize']} is too small for MegaLoc (at least 126 = 9x14)"
+            f"--device {dev!r} (conf 'device') is not a device: use auto, cpu, cuda or cuda:N"
         )
     if p["interpolation"] not in ("bilinear", "bicubic", "area", "nearest"):
         raise ConfigError(f"preprocessing.interpolation '{p['interpolation']}' is not supported")
@@ -275,10 +298,12 @@ def run(
         an ExtractReport; failures (unreadable images) are listed, not raised.
     """
     conf = get_conf(conf)
+    check_output(output)
     image_dir, output = Path(image_dir), Path(output)
     names = list_images(image_dir, image_list)  # refuses whitespace names before any work
     rank, world, local = shard_from_env() if shard is None else (shard[0], shard[1], shard[0])
     out = shard_path(output, rank, world) if world > 1 else output
+    check_output(out)
     names = names[rank::world]
     device = (
         next(model.parameters()).device if model is not None else pick_device(conf["device"], local)
@@ -286,6 +311,11 @@ def run(
     autocast_for(conf["precision"], device)  # unsupported precision: refused before any work
     if overwrite:
         remove_outputs(out)
+    else:  # other preprocessing/model: refused before the weights are loaded
+        cheap = file_attrs(conf, None)
+        precheck(out, cheap)
+        if world > 1:
+            precheck(output, cheap)
     if model is None:
         from .weights import load_megaloc
 
@@ -295,20 +325,39 @@ def run(
         if weights_info is None:
             logger.warning("model passed without weights_info: weights are not recorded/checked")
     attrs = file_attrs(conf, weights_info)
+    attrs["image_root"] = str(image_dir.resolve())
     if world > 1:
         attrs["shard"] = f"{rank}/{world}"
     writer = DescriptorWriter(out, attrs, fold_every=conf["fold_every"])
     done = writer.open()
-    if world > 1 and output.exists():  # names of an earlier merged file count as done
-        check_compatible(output, read_attrs(output), attrs, "Pass --overwrite or another --output.")
-        done |= set(list_names(output))
-    report = ExtractReport(output=out, skipped=[n for n in names if n in done])
-    todo = [n for n in names if n not in done]
+    try:
+        recorded = read_fingerprints(out) if done else {}
+        if world > 1 and output.exists():  # names of an earlier merged file count as done
+            check_compatible(output, read_attrs(output), attrs, HINT)
+            done |= set(list_names(output))
+            recorded = {**read_fingerprints(output), **recorded}
+    except BaseException:
+        writer.close()
+        raise
+    current = {n: fingerprint(image_dir / n) for n in names}
+    # a name without a recorded fingerprint (older files) counts as unchanged
+    report = ExtractReport(output=out)
+    report.changed = [n for n in names if n in done and recorded.get(n, current[n]) != current[n]]
+    changed = set(report.changed)
+    report.skipped = [n for n in names if n in done and n not in changed]
+    todo = [n for n in names if n not in done or n in changed]
     if report.skipped:
         logger.info("%d image(s) already in %s are skipped", len(report.skipped), out)
+    if report.changed:
+        logger.info(
+            "%d image(s) in %s changed since extracted (size or modification time): extracted "
+            "again, their descriptors replaced",
+            len(report.changed),
+            out,
+        )
     try:
         if todo:
-            _extract(conf, model, device, image_dir, todo, writer, report)
+            _extract(conf, model, device, image_dir, todo, current, writer, report)
     finally:
         writer.close()
     _summary(report, len(names))
@@ -321,10 +370,14 @@ def _extract(
     device: torch.device,
     image_dir: Path,
     todo: list[str],
+    fingerprints: Mapping[str, tuple[int, int]],
     writer: DescriptorWriter,
     report: ExtractReport,
 ) -> None:
-    """Read, batch by network input size, describe and journal ``todo``."""
+    """Read, batch by network input size, describe and journal ``todo``.
+
+    ``fingerprints``: name -> ``(size, mtime_ns)`` of its file, recorded with the descriptor.
+    """
     workers = min(int(conf["num_workers"]), len(todo))
     loader = DataLoader(
         ImageDataset(image_dir, todo, conf),
@@ -347,14 +400,16 @@ def _extract(
         if conf["precision"] != "fp32":
             y = F.normalize(y, dim=-1)
         desc = y.cpu().numpy().astype(np.float16 if conf["as_half"] else np.float32)
-        writer.add([n for n, _, _ in items], desc, np.array([s for _, _, s in items]))
+        batch = [n for n, _, _ in items]
+        fps = np.array([fingerprints[n] for n in batch], dtype=np.int64)
+        writer.add(batch, desc, np.array([s for _, _, s in items]), fps)
         report.extracted.extend(n for n, _, _ in items)
         bar.update(len(items))
 
     with tqdm(total=len(todo), unit="img", desc="megaloc-extract", disable=None) as bar:
         for name, tensor, size, error in loader:
             if tensor is None:
-                logger.error("skipped %s", error)
+                logger.warning("%s: no descriptor", error)
                 report.failed[name] = error
                 bar.update(1)
                 continue
@@ -369,10 +424,12 @@ def _extract(
 
 
 def _summary(report: ExtractReport, total: int) -> None:
+    changed = f" ({len(report.changed)} changed since extracted)" if report.changed else ""
     logger.info(
-        "%s: %d extracted, %d already there, %d failed (of %d)",
+        "%s: %d extracted%s, %d already there, %d failed (of %d)",
         report.output,
         len(report.extracted),
+        changed,
         len(report.skipped),
         len(report.failed),
         total,
@@ -381,7 +438,7 @@ def _summary(report: ExtractReport, total: int) -> None:
         logger.error(
             "%d image(s) could not be read and have no descriptor:\n  %s",
             len(report.failed),
-            "\n  ".join(f"{n}: {r}" for n, r in sorted(report.failed.items())),
+            "\n  ".join(r for _, r in sorted(report.failed.items())),  # r names the file
         )
 
 

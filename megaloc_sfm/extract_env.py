@@ -40,9 +40,19 @@ def pick_device(name: str, local_rank: int = 0) -> torch.device:
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda":
         name = f"cuda:{local_rank % max(1, torch.cuda.device_count())}"
-    dev = torch.device(name)
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError) as err:
+        raise ExtractError(
+            f"--device {name!r} is not a device: use auto, cpu, cuda or cuda:N"
+        ) from err
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ExtractError("--device cuda was asked for but CUDA is not available; use cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ExtractError(
+            f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s) "
+            f"(cuda:0 to cuda:{torch.cuda.device_count() - 1})"
+        )
     return dev
 
 
@@ -84,3 +94,21 @@ def file_attrs(conf: Mapping[str, Any], info: Any) -> dict[str, Any]:
     else:
         attrs.update(weights="", weights_source="", weights_sha256="", weights_revision="")
     return attrs
+
+
+def fingerprint(path: Path) -> tuple[int, int]:
+    """``(size in bytes, mtime in ns)`` of a file; ``(-1, -1)`` if it cannot be read."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return (-1, -1)
+    return (int(st.st_size), int(st.st_mtime_ns))
+
+
+def check_output(output: str | Path) -> None:
+    """Refuse an ``output`` that is a folder (or names one with a trailing slash)."""
+    raw = os.fspath(output)
+    if raw.endswith(("/", os.sep)) or Path(raw).is_dir():
+        raise ExtractError(
+            f"--output must be a .h5 file path, not a folder: {raw} (e.g. {Path(raw) / 'feats.h5'})"
+        )

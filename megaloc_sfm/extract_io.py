@@ -10,7 +10,10 @@ be left unreadable), so the descriptor file is never written in place:
    ``FILE.h5.partial/fold.h5.tmp``, adding the journals' entries there and
    ``os.replace``-ing the copy onto ``FILE.h5``; only then are the journals
    deleted. A kill at any step leaves either the old or the new file, plus
-   journals whose names are skipped if they are already in the file.
+   journals that are folded again (their entries replace the file's, with the same values).
+   A journal entry of a name already in the file replaces it (an image that changed
+   since it was extracted); each entry carries the fingerprint of its source file
+   (group attributes ``source_size``, ``source_mtime_ns``).
 3. Folding happens at the start of a resumed run, at the end of a run, and
    whenever the journal holds at least ``max(fold_every, entries in FILE.h5)``
    descriptors (the geometric rule keeps the total copying within about twice
@@ -37,7 +40,14 @@ import h5py
 import numpy as np
 
 from .errors import UserError
-from .io.h5 import DescriptorFileError, list_names, read_attrs, write_attrs, write_entries
+from .io.h5 import (
+    FINGERPRINT_KEYS,
+    DescriptorFileError,
+    list_names,
+    read_attrs,
+    write_attrs,
+    write_entries,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -46,6 +56,8 @@ JOURNAL_SUFFIX = ".partial"
 COMPAT_KEYS = ("model", "descriptor_dim", "weights", "preprocessing")
 #: attributes whose values are joined (``"bf16,fp32"``) when runs differ
 UNION_KEYS = ("precision", "dtype")
+#: what to do about a descriptor file that cannot take new descriptors
+HINT = "Delete it, pass --overwrite to megaloc-extract, or choose another descriptor file."
 
 
 class IncompatibleFileError(UserError, ValueError):
@@ -161,7 +173,7 @@ class DescriptorWriter:
         attrs: dict[str, Any],
         *,
         fold_every: int = 2048,
-        hint: str = "Pass --overwrite to start the file anew, or choose another --output.",
+        hint: str = HINT,
     ) -> None:
         self.output = Path(output)
         self.attrs = dict(attrs)
@@ -195,8 +207,8 @@ class DescriptorWriter:
                 existing = read_attrs(self.output)
             except DescriptorFileError as err:
                 raise DescriptorFileError(
-                    f"{self.output} exists but is not a readable HDF5 file ({err.__cause__}); "
-                    f"{self.hint}"
+                    f"{self.output} exists but is not a readable HDF5 file "
+                    f"({err.__cause__ or err}). {self.hint}"
                 ) from err
             check_compatible(self.output, existing, self.attrs, self.hint)
         if meta.exists():
@@ -214,8 +226,18 @@ class DescriptorWriter:
         self._in_file = len(done)
         return done
 
-    def add(self, names: Sequence[str], descriptors: np.ndarray, image_sizes: np.ndarray) -> None:
-        """Journal one batch: ``descriptors [B, D]``, ``image_sizes [B, 2]`` (w, h)."""
+    def add(
+        self,
+        names: Sequence[str],
+        descriptors: np.ndarray,
+        image_sizes: np.ndarray,
+        fingerprints: np.ndarray | None = None,
+    ) -> None:
+        """Journal one batch: ``descriptors [B, D]``, ``image_sizes [B, 2]`` (w, h).
+
+        ``fingerprints [B, 2]`` int64: ``(size, mtime_ns)`` of each source file, or None.
+        Names already in the file get their entry replaced at the next fold.
+        """
         if not len(names):
             return
         self._seq += 1
@@ -225,6 +247,8 @@ class DescriptorWriter:
             "descriptors": np.asarray(descriptors),
             "image_sizes": np.asarray(image_sizes, dtype=np.int64),
         }
+        if fingerprints is not None:
+            arrays["fingerprints"] = np.asarray(fingerprints, dtype=np.int64).reshape(-1, 2)
         _atomic_bytes(path, lambda f: np.savez(f, **arrays))
         self._pending += len(names)
         if self._pending >= max(self.fold_every, self._in_file):
@@ -266,7 +290,18 @@ class DescriptorWriter:
                 try:
                     with np.load(j, allow_pickle=False) as z:
                         names = [str(n) for n in z["names"]]
-                        added += write_entries(fd, names, z["descriptors"], z["image_sizes"])
+                        extra = None
+                        if "fingerprints" in z.files:
+                            fp = z["fingerprints"]
+                            extra = {k: fp[:, i] for i, k in enumerate(FINGERPRINT_KEYS)}
+                        added += write_entries(
+                            fd,
+                            names,
+                            z["descriptors"],
+                            z["image_sizes"],
+                            replace=True,
+                            group_attrs=extra,
+                        )
                 except (OSError, ValueError, KeyError) as err:  # only on disk faults
                     logger.warning("unreadable journal %s (%s); its images are redone", j, err)
         with open(tmp, "rb+") as f:
@@ -318,6 +353,25 @@ def release_inherited_locks() -> None:
         with contextlib.suppress(OSError):
             os.close(fd)
     _HELD_LOCKS.clear()
+
+
+def precheck(output: Path, attrs: dict[str, Any], hint: str = HINT) -> None:
+    """Refuse early (before the model is loaded) a file or journal made with other settings.
+
+    Only what is readable is checked (an unreadable file is refused by
+    :meth:`DescriptorWriter.open`); weights are compared only if ``attrs`` has them.
+    """
+    if output.is_file():
+        with contextlib.suppress(DescriptorFileError):
+            check_compatible(output, read_attrs(output), attrs, hint)
+    meta = journal_dir(output) / "meta.json"
+    if meta.is_file():
+        try:
+            old = json.loads(meta.read_text())
+        except (OSError, ValueError):
+            return
+        if isinstance(old, dict):
+            check_compatible(output, old, attrs, hint)
 
 
 def remove_outputs(output: Path) -> None:

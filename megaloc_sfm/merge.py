@@ -102,6 +102,9 @@ def main(
             kept, its settings checked) unless ``overwrite``.
     """
     conf = merge_conf(default_conf, conf)
+    raw = os.fspath(output)
+    if raw.endswith(("/", os.sep)) or Path(raw).is_dir():
+        raise MergeError(f"--output must be a .h5 file path, not a folder: {raw}")
     output = Path(output)
     inputs = [Path(p) for p in inputs]
     if not inputs:
@@ -151,6 +154,8 @@ def _copy(src: Path, out: h5py.File, where: dict[str, Path], atol: float) -> Non
                     )
                 continue
             dst = out.require_group(name)
+            for k, v in grp.attrs.items():  # e.g. the source fingerprint
+                dst.attrs[k] = v
             dst.create_dataset(DESCRIPTOR_KEY, data=vec)
             if "image_size" in grp:
                 dst.create_dataset("image_size", data=grp["image_size"][()])

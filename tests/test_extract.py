@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import signal
@@ -19,7 +20,9 @@ import torch.nn.functional as F
 from PIL import Image
 
 from megaloc_sfm.cli.extract import main as cli_main
+from megaloc_sfm.config import ConfigError
 from megaloc_sfm.extract import ExtractError, get_conf, run, target_size
+from megaloc_sfm.extract import main as extract_main
 from megaloc_sfm.extract_io import IncompatibleFileError, journal_dir
 from megaloc_sfm.io.h5 import list_names, read_attrs, read_descriptors
 from megaloc_sfm.models.megaloc import IMAGENET_MEAN, IMAGENET_STD
@@ -171,7 +174,7 @@ def test_whitespace_refused_before_any_work(tmp_path: Path, data_dir: Path, caps
 
 
 def test_corrupt_files_skipped_and_reported(
-    tmp_path: Path, data_dir: Path, fill_rule_weights: Path, capsys
+    tmp_path: Path, data_dir: Path, fill_rule_weights: Path, capsys, caplog
 ) -> None:
     d = tmp_path / "img"
     d.mkdir()
@@ -182,14 +185,22 @@ def test_corrupt_files_skipped_and_reported(
     out = tmp_path / "f.h5"
     args = ["--images", str(d), "--output", str(out), "--weights", str(fill_rule_weights)]
     args += ["--conf", CONF, "--num-workers", "1"]
-    assert cli_main(args) == 1
+    with caplog.at_level(logging.INFO):
+        assert cli_main(args) == 1
     text = capsys.readouterr().out
-    assert "2 image(s) failed" in text and "text.jpg" in text and "truncated.jpg" in text
+    assert "2 image(s) failed" in text and "good.jpg" not in text
     assert list_names(out) == ["good.jpg"]
-    # a rerun skips what is done and still reports the failures
-    assert cli_main(args) == 1
-    text = capsys.readouterr().out
-    assert "text.jpg" in text and "good.jpg" not in text.split("failed")[1]
+    logged = [r for r in caplog.records if "text.jpg" in r.getMessage()]
+    # each failure reported once when it happens (a warning) and once in the summary
+    assert [r.levelno for r in logged] == [logging.WARNING, logging.ERROR]
+    assert sum(r.getMessage().count("truncated.jpg") for r in caplog.records) == 2
+    assert text.count("text.jpg") == 0
+    # a rerun skips what is done and still reports the failures (once each again)
+    caplog.clear()
+    with caplog.at_level(logging.INFO):
+        assert cli_main(args) == 1
+    assert "2 image(s) failed" in capsys.readouterr().out
+    assert sum(r.getMessage().count("text.jpg") for r in caplog.records) == 2
     assert list_names(out) == ["good.jpg"]
 
 
@@ -229,7 +240,11 @@ def test_mismatched_settings_refused(
     with pytest.raises(IncompatibleFileError) as err:
         run("megaloc-168", images, out, model=fill_rule_model, weights_info=info)
     msg = str(err.value)
-    assert str(out) in msg and "preprocessing.resize" in msg and "--overwrite" in msg
+    assert str(out) in msg and "preprocessing.resize" in msg
+    assert msg.endswith(
+        "Delete it, pass --overwrite to megaloc-extract, or choose another descriptor file."
+    )
+    assert "--output" not in msg
     other = WeightsInfo(info.path, "argument", "/elsewhere/other.safetensors", sha256="ab" * 32)
     with pytest.raises(IncompatibleFileError, match="weights: sha256") as err:
         run(CONF, images, out, model=fill_rule_model, weights_info=other)
@@ -405,6 +420,148 @@ def test_writer_refuses_a_file_that_is_not_hdf5(tmp_path: Path) -> None:
 
     out = tmp_path / "notes.h5"
     out.write_text("my notes\n")
-    with pytest.raises(DescriptorFileError, match=r"not a readable HDF5 file.*--overwrite"):
+    with pytest.raises(DescriptorFileError, match=r"not a readable HDF5 file \(.+\)\. Delete it"):
         DescriptorWriter(out, {"model": "megaloc"}).open()
     assert out.read_text() == "my notes\n" and not journal_dir(out).exists()
+
+
+# --- QA findings -----------------------------------------------------------------------------
+
+
+def _fingerprint(path: Path) -> list[int]:
+    st = path.stat()
+    return [st.st_size, st.st_mtime_ns]
+
+
+def test_changed_image_is_extracted_again(
+    tmp_path: Path, data_dir: Path, fill_rule_model, info
+) -> None:
+    d = tmp_path / "img"
+    d.mkdir()
+    shutil.copy(data_dir / "corridor/query/0000000.jpg", d / "01.jpg")
+    shutil.copy(data_dir / "corridor/query/0000001.jpg", d / "02.jpg")
+    out = tmp_path / "f.h5"
+    conf = get_conf("megaloc-168")
+    conf["num_workers"] = 0
+    first = run(conf, d, out, model=fill_rule_model, weights_info=info)
+    assert sorted(first.extracted) == ["01.jpg", "02.jpg"] and not first.changed
+    assert read_attrs(out)["image_root"] == str(d.resolve())
+    with h5py.File(out, "r") as fd:
+        for n in ("01.jpg", "02.jpg"):
+            got = [int(fd[n].attrs["source_size"]), int(fd[n].attrs["source_mtime_ns"])]
+            assert got == _fingerprint(d / n)
+    old = read_descriptors(out, ["01.jpg"])[1][0]
+    # another photo under the same name: its descriptor is replaced
+    shutil.copy(data_dir / "corridor/ref/0000050.jpg", d / "01.jpg")
+    again = run(conf, d, out, model=fill_rule_model, weights_info=info)
+    assert again.changed == ["01.jpg"] == again.extracted and again.skipped == ["02.jpg"]
+    assert hloc_names(out) == ["01.jpg", "02.jpg"]
+    new = hloc_descriptors(out, ["01.jpg"])[0]
+    with torch.inference_mode():
+        expected = fill_rule_model(independent_input(d / "01.jpg", (168, 168)))[0].numpy()
+    np.testing.assert_allclose(new, expected, atol=1e-5)
+    assert float(new @ old) < 0.9999
+    with h5py.File(out, "r") as fd:
+        assert [int(v) for v in fd["01.jpg"].attrs.values()] != []
+        assert int(fd["01.jpg"].attrs["source_size"]) == (d / "01.jpg").stat().st_size
+    # the same bytes with a new modification time count as changed too; then all is skipped
+    os.utime(d / "02.jpg", ns=(1, 10**18))
+    assert run(conf, d, out, model=fill_rule_model, weights_info=info).changed == ["02.jpg"]
+    assert run(conf, d, out, model=fill_rule_model, weights_info=info).extracted == []
+    # an entry written without a fingerprint (older files) counts as unchanged
+    with h5py.File(out, "a") as fd:
+        for k in ("source_size", "source_mtime_ns"):
+            del fd["02.jpg"].attrs[k]
+    shutil.copy(data_dir / "corridor/ref/0000051.jpg", d / "02.jpg")
+    last = run(conf, d, out, model=fill_rule_model, weights_info=info)
+    assert last.extracted == [] and sorted(last.skipped) == ["01.jpg", "02.jpg"]
+
+
+def test_writer_replaces_a_name_on_fold(tmp_path: Path) -> None:
+    from megaloc_sfm.extract_io import DescriptorWriter
+
+    out = tmp_path / "w.h5"
+    attrs = {"model": "megaloc", "preprocessing": "{}"}
+    w = DescriptorWriter(out, attrs)
+    w.open()
+    w.add(["a/x.jpg", "y.jpg"], np.ones((2, 4), np.float32), np.ones((2, 2)), np.ones((2, 2)))
+    w.close()
+    w = DescriptorWriter(out, attrs)
+    assert w.open() == {"a/x.jpg", "y.jpg"}
+    w.add(["a/x.jpg"], np.full((1, 4), 2, np.float32), [[5, 6]], np.array([[7, 8]]))
+    w.close()
+    names, desc = read_descriptors(out)
+    assert names == hloc_names(out) == ["a/x.jpg", "y.jpg"]
+    np.testing.assert_array_equal(desc, [[2, 2, 2, 2], [1, 1, 1, 1]])
+    with h5py.File(out, "r") as fd:
+        assert fd["a/x.jpg/image_size"][()].tolist() == [5, 6]
+        assert dict(fd["a/x.jpg"].attrs) == {"source_size": 7, "source_mtime_ns": 8}
+
+
+def test_output_folder_refused(tmp_path: Path, data_dir: Path, capsys) -> None:
+    imgs = tmp_path / "lq"
+    imgs.mkdir()
+    shutil.copy(data_dir / "corridor/query/0000000.jpg", imgs / "a.jpg")
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "notes.txt").write_text("x\n")
+    no = str(tmp_path / "no.safetensors")  # nothing is loaded: status 1, not 2
+    for output, extra in ((victim, ["--overwrite"]), (victim, []), (f"{tmp_path}/new/", [])):
+        rc = cli_main(["--images", str(imgs), "--output", str(output), "--weights", no, *extra])
+        assert rc == 1
+        assert "--output must be a .h5 file path, not a folder" in capsys.readouterr().err
+    assert (victim / "notes.txt").read_text() == "x\n" and sorted(os.listdir(victim)) == [
+        "notes.txt"
+    ]
+    assert not (tmp_path / "new").exists() and not journal_dir(victim).exists()
+    with pytest.raises(ExtractError, match="not a folder"):
+        extract_main(None, imgs, victim, overwrite=True, weights=no)
+    assert (victim / "notes.txt").exists()
+
+
+def test_bad_device_and_sizes_refused_before_loading(
+    tmp_path: Path, data_dir: Path, capsys
+) -> None:
+    imgs = tmp_path / "img"
+    imgs.mkdir()
+    shutil.copy(data_dir / "corridor/query/0000000.jpg", imgs / "a.jpg")
+    base = ["--images", str(imgs), "--weights", str(tmp_path / "no.safetensors")]
+    out = tmp_path / "bad" / "x.h5"
+    assert cli_main([*base, "--output", str(out), "--device", "foo"]) == 1
+    err = capsys.readouterr().err
+    assert "--device 'foo'" in err and "cuda:N" in err and "Traceback" not in err
+    assert not out.parent.exists()
+    for opt, shown in (
+        (["--resize-max", "0"], "--resize-max 0"),
+        (["--resize-max", "50"], "--resize-max 50"),
+        (["--conf", "megaloc-max100"], "megaloc-max100"),
+        (["--conf", "megaloc-100"], "megaloc-100"),
+        (["--conf", "megaloc-112"], "megaloc-112"),
+    ):
+        assert cli_main([*base, "--output", str(out), *opt]) == 1, opt
+        err = capsys.readouterr().err
+        assert shown in err and "at least 126" in err, err
+    assert not out.parent.exists()
+    for bad in ("megaloc-max125", "megaloc-125", "megaloc-max-1"):
+        with pytest.raises(ConfigError):
+            get_conf(bad)
+    with pytest.raises(ConfigError, match="--device"):
+        get_conf({"device": "cuda:x"})
+    assert get_conf("megaloc-max126")["preprocessing"]["resize_max"] == 126
+    assert get_conf("megaloc-126")["preprocessing"]["resize"] == 126
+    assert get_conf({"device": "cuda:1"})["device"] == "cuda:1"
+
+
+def test_incompatible_file_refused_before_loading(
+    tmp_path: Path, images: Path, reference: Path, capsys
+) -> None:
+    out = tmp_path / "f.h5"
+    shutil.copy(reference, out)
+    before = out.read_bytes()
+    args = ["--images", str(images), "--output", str(out), "--conf", "megaloc-168"]
+    # a missing checkpoint would give status 2: status 1 shows the weights were not loaded
+    assert cli_main([*args, "--weights", str(tmp_path / "no.safetensors")]) == 1
+    err = capsys.readouterr().err
+    assert f"{out} was made with other settings" in err
+    assert "Delete it, pass --overwrite to megaloc-extract, or choose another descriptor" in err
+    assert out.read_bytes() == before and not journal_dir(out).exists()

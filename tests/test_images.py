@@ -89,8 +89,9 @@ def test_corrupt_files_are_named(tmp_path: Path, data_dir: Path) -> None:
     (tmp_path / "truncated.jpg").write_bytes(data[: len(data) // 3])
     (tmp_path / "empty.png").write_bytes(b"")
     for name in ("text.jpg", "truncated.jpg", "empty.png", "missing.jpg"):
-        with pytest.raises(ImageReadError, match=re.escape(name)):
+        with pytest.raises(ImageReadError, match=re.escape(name)) as err:
             read_image(tmp_path / name)
+        assert str(err.value).count(name) == 1, err.value  # named once, not repeated
 
 
 def test_list_images_recursive_any_case(tmp_path: Path, data_dir: Path) -> None:
@@ -138,3 +139,32 @@ def test_empty_or_missing_folder(tmp_path: Path) -> None:
         list_images(tmp_path)
     with pytest.raises(ImageListError, match="not found"):
         list_images(tmp_path / "nope")
+
+
+def test_image_list_from_a_pipe(tmp_path: Path, data_dir: Path) -> None:
+    """``--image-list <(ls ...)`` is a pipe (/dev/fd/N), not a regular file: it is read."""
+    import os
+    import threading
+
+    for n in ("a.jpg", "b.jpg", "c.jpg"):
+        shutil.copy(data_dir / PHOTO, tmp_path / n)
+    fifo = tmp_path / "list.fifo"
+    os.mkfifo(fifo)
+
+    def feed() -> None:
+        with open(fifo, "w") as f:
+            f.write("c.jpg\na.jpg\n")
+
+    t = threading.Thread(target=feed)
+    t.start()
+    try:
+        assert list_images(tmp_path, fifo) == ["a.jpg", "c.jpg"]
+    finally:
+        t.join(timeout=10)
+    with pytest.raises(ImageListError, match="is a folder"):
+        list_images(tmp_path, tmp_path)
+    with pytest.raises(ImageListError, match=r"cannot read the image list .*bin"):
+        (tmp_path / "list.bin").write_bytes(b"\xff\xfe\x00bad")
+        list_images(tmp_path, tmp_path / "list.bin")
+    with pytest.raises(ImageListError, match="image list not found"):
+        list_images(tmp_path, tmp_path / "none.txt")

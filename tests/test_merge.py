@@ -90,6 +90,12 @@ def test_merge_cli_joins_the_shards(sharded, tmp_path: Path, capsys) -> None:
         assert attrs[key] == shard_attrs[key]
     with h5py.File(merged, "r") as fd:
         assert fd["lund/01.jpg/image_size"][()].tolist() == [1024, 768]
+        # the per-image source fingerprints (group attributes) are kept
+        for rank in range(2):
+            with h5py.File(shard_path(out, rank, 2), "r") as sd:
+                for n in list_names(shard_path(out, rank, 2)):
+                    assert dict(fd[n].attrs) == dict(sd[n].attrs) != {}
+    assert attrs["image_root"] == shard_attrs["image_root"]
     # merging again (explicit inputs) is idempotent: same names, same values
     merge(None, [shard_path(merged, 1, 2)], merged)
     assert read_descriptors(merged)[0] == names
@@ -154,3 +160,15 @@ def test_merge_refusals(sharded, tmp_path: Path) -> None:
     with pytest.raises(MergeError, match=r"rank\(s\) 1 of 3 missing"):
         find_shards(target)
     assert merge_cli(["--output", str(target), str(tmp_path / "none.h5")]) == 1
+
+
+def test_merge_refuses_a_folder_output(sharded, tmp_path: Path) -> None:
+    _, out, _, _ = sharded
+    folder = tmp_path / "victim"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("x\n")
+    inputs = [shard_path(out, 0, 2), shard_path(out, 1, 2)]
+    for target in (folder, f"{tmp_path}/new/"):
+        with pytest.raises(MergeError, match="not a folder"):
+            merge(None, inputs, target, overwrite=True)
+    assert os.listdir(folder) == ["notes.txt"] and not (tmp_path / "new").exists()

@@ -18,7 +18,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="megaloc-extract",
         description="Compute MegaLoc global descriptors (8448-d) for every image of a folder and "
         "store them in hloc's layout (one group per image, dataset 'global_descriptor'). "
-        "Resumable: rerun the same command after an interruption. Under torchrun each process "
+        "Resumable: rerun the same command after an interruption; an image whose file changed "
+        "(size or modification time) since its descriptor was written is extracted again. "
+        "Under torchrun each process "
         "writes its shard FILE.rank{r}-of-{w}.h5 (join them with megaloc-merge).",
     )
     p.add_argument("--images", required=True, help="image folder (searched recursively)")
@@ -34,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--resize-max",
         type=int,
         help="keep the aspect ratio with the long side at N (rounded to multiples of 14); "
-        "same as --conf megaloc-maxN",
+        "same as --conf megaloc-maxN (at least 126)",
     )
     p.add_argument("--batch-size", type=int, help="images per forward pass (default from preset)")
     p.add_argument("--num-workers", type=int, help="image reading processes (default 2)")
@@ -63,7 +65,7 @@ def _body(args: argparse.Namespace) -> int:
     from ..extract import run as extract
 
     conf = get_conf(args.conf)
-    if args.resize_max:
+    if args.resize_max is not None:
         conf["preprocessing"].update(resize=None, resize_max=args.resize_max)
         conf["output"] = f"global-feats-megaloc-max{args.resize_max}"
     override = {
@@ -86,15 +88,17 @@ def _body(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
     )
     if report.failed:
+        # the names and reasons are in the log (a warning each, and the summary)
         print(
             f"megaloc-extract: {len(report.failed)} image(s) failed and have no descriptor in "
-            f"{report.output}:"
+            f"{report.output} (listed above); {len(report.extracted)} extracted, "
+            f"{len(report.skipped)} already there"
         )
-        for name, reason in sorted(report.failed.items()):
-            print(f"  {name}: {reason}")
         return 1
+    changed = f" ({len(report.changed)} changed since extracted)" if report.changed else ""
     print(
-        f"{report.output}: {len(report.extracted)} extracted, {len(report.skipped)} already there"
+        f"{report.output}: {len(report.extracted)} extracted{changed}, "
+        f"{len(report.skipped)} already there"
     )
     return 0
 

@@ -5,11 +5,15 @@ nested groups), holding the dataset ``global_descriptor`` of shape ``(D,)``
 (float32, or float16 with ``as_half``) and ``image_size`` = ``[w, h]`` of the
 original image. File-level attributes record the model, the weights and the
 preprocessing (see ``megaloc_sfm.extract``).
+
+Each image group may also carry the attributes ``source_size`` (bytes) and
+``source_mtime_ns`` of the image file its descriptor was computed from (a
+fingerprint; hloc ignores attributes, so the layout stays hloc-readable).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import h5py
@@ -18,6 +22,8 @@ import numpy as np
 from ..errors import UserError
 
 DESCRIPTOR_KEY = "global_descriptor"
+#: group attributes fingerprinting the source image of a descriptor
+FINGERPRINT_KEYS = ("source_size", "source_mtime_ns")
 
 
 class DescriptorFileError(UserError, ValueError):
@@ -55,6 +61,21 @@ def read_attrs(path: str | Path) -> dict:
     """File-level attributes (model, weights, preprocessing) as a plain dict."""
     with _open(Path(path)) as fd:
         return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in fd.attrs.items()}
+
+
+def read_fingerprints(path: str | Path, key: str = DESCRIPTOR_KEY) -> dict[str, tuple[int, int]]:
+    """``name -> (source_size, source_mtime_ns)`` for the entries that record them.
+
+    Entries written without a fingerprint (older files, other tools) are left out.
+    """
+    out: dict[str, tuple[int, int]] = {}
+    names = list_names(path, key)
+    with _open(Path(path)) as fd:
+        for n in names:
+            a = fd[n].attrs
+            if all(k in a for k in FINGERPRINT_KEYS):
+                out[n] = (int(a[FINGERPRINT_KEYS[0]]), int(a[FINGERPRINT_KEYS[1]]))
+    return out
 
 
 def read_descriptors(
@@ -120,6 +141,9 @@ def write_entries(
     descriptors: np.ndarray,
     image_sizes: np.ndarray | None = None,
     key: str = DESCRIPTOR_KEY,
+    *,
+    replace: bool = False,
+    group_attrs: Mapping[str, Sequence] | None = None,
 ) -> int:
     """Write one group per name, as hloc's ``extract_features`` does.
 
@@ -128,19 +152,31 @@ def write_entries(
         names: image names; a ``/`` makes nested groups.
         descriptors: ``[N, D]`` float32 or float16, written as given.
         image_sizes: ``[N, 2]`` ``(w, h)`` of the original images, or None.
+        replace: replace the entries of names already holding ``key``
+            (default: leave them as they are).
+        group_attrs: ``attribute -> [N] values`` set on each name's group
+            (e.g. the ``FINGERPRINT_KEYS``).
     Returns:
-        The number of names written; names already holding ``key`` are left as they are.
+        The number of names written (replaced ones included).
     """
     written = 0
     for i, name in enumerate(names):
         if name in fd and key in fd[name]:
-            continue
+            if not replace:
+                continue
+            del fd[name][key]
+            for k in FINGERPRINT_KEYS:  # a stale fingerprint must not survive a replacement
+                if k in fd[name].attrs:
+                    del fd[name].attrs[k]
         grp = fd.require_group(name)
         grp.create_dataset(key, data=descriptors[i])
         if image_sizes is not None:
             if "image_size" in grp:
                 del grp["image_size"]
             grp.create_dataset("image_size", data=np.asarray(image_sizes[i], dtype=np.int64))
+        for k, values in (group_attrs or {}).items():
+            v = values[i]
+            grp.attrs[k] = v.item() if isinstance(v, np.generic) else v
         written += 1
     return written
 

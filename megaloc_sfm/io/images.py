@@ -61,10 +61,20 @@ def _is_image(name: str) -> bool:
 
 
 def _read_list_file(path: Path) -> list[str]:
-    if not path.is_file():
-        raise ImageListError(f"image list not found: {path}")
+    # any readable path: a regular file, a pipe (``<(ls ...)``, /dev/stdin), a device
+    if path.is_dir():
+        raise ImageListError(f"the image list {path} is a folder; give a text file of names")
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ImageListError(f"image list not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ImageListError(
+            f"cannot read the image list {path} ({err}); give a readable text file of names, "
+            "one per line"
+        ) from err
     names = []
-    for line in path.read_text().splitlines():
+    for line in text.splitlines():
         line = line.strip()
         if line and not line.startswith("#"):
             names.append(line)
@@ -190,6 +200,14 @@ def _read_cv2(path: Path, exif_orientation: bool) -> np.ndarray | None:
     return to_rgb8(arr, "bgr")
 
 
+def _reason(err: BaseException, path: Path) -> str:
+    """The decoder's message without the file name it may repeat (it is named once)."""
+    text = str(err)
+    for form in (f" '{path}'", f' "{path}"', f" {path}"):
+        text = text.replace(form, "")
+    return text.strip() or type(err).__name__
+
+
 def read_image(path: str | Path, *, exif_orientation: bool = True) -> np.ndarray:
     """Read one image as RGB 8-bit.
 
@@ -214,9 +232,9 @@ def read_image(path: str | Path, *, exif_orientation: bool = True) -> np.ndarray
         except Exception:
             out = None
         if out is None:
-            raise ImageReadError(f"cannot read image {path}: {err}") from err
+            raise ImageReadError(f"cannot read image {path}: {_reason(err, path)}") from err
     except (OSError, SyntaxError, EOFError) as err:
-        raise ImageReadError(f"cannot read image {path}: {err}") from err
+        raise ImageReadError(f"cannot read image {path}: {_reason(err, path)}") from err
     if not out.flags.writeable:  # arrays viewing Pillow's buffer are read-only
         out = out.copy()
     if out.shape[0] == 0 or out.shape[1] == 0:
