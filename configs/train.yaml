@@ -42,7 +42,7 @@ train:
   min_lr_ratio: 0.1
   grad_clip: null
   precision: bf16
-  num_workers: 8
+  num_workers: 8         # image loaders per dataset; null: one per available CPU, at most 4
   log_every: 50
   save_every: 1000
 loss: {alpha: 1.0, beta: 50.0, base: 0.0, epsilon: 0.1}

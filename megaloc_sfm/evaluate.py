@@ -84,6 +84,31 @@ def recall_at_n(
     return {int(n): float(100.0 * np.mean((first >= 0) & (first < n))) for n in ns}
 
 
+def split_recall_ns(ns: Sequence[int], num_database: int) -> tuple[list[int], dict[str, Any]]:
+    """The N values worth reporting on a database of ``num_database`` images.
+
+    With N >= the database size every database image is retrieved, so every
+    query with a positive counts and recall@N is 100% whatever the model does:
+    such N are left out. Returns ``(kept, left_out)``, ``left_out`` being ``{}``
+    or ``{"N": [...], "reason": "..."}`` (for the JSON report). Raises
+    EvaluationError when no N is left.
+    """
+    kept = [int(n) for n in ns if n < num_database]
+    dropped = [int(n) for n in ns if n >= num_database]
+    if not dropped:
+        return kept, {}
+    listed = ", ".join(f"R@{n}" for n in dropped)
+    reason = (
+        f"{listed} left out: not smaller than the {num_database} database image(s), so "
+        "every query would count (100% whatever the ranking)"
+    )
+    if not kept:
+        raise EvaluationError(
+            f"nothing to report: {reason}; use a larger database or smaller recall_at values"
+        )
+    return kept, {"N": dropped, "reason": reason}
+
+
 def format_recall_table(result: Mapping[str, Any]) -> str:
     """The terminal table of a result dict (as returned by :func:`evaluate`)."""
     recall = result["recall"]
@@ -96,6 +121,9 @@ def format_recall_table(result: Mapping[str, Any]) -> str:
         head,
         vals,
     ]
+    left_out = result.get("recall_left_out") or {}
+    if left_out:
+        lines.append(left_out["reason"])
     if result["num_without_positive"]:
         names = result.get("queries_without_positive") or []
         shown = ", ".join(names[:5]) + (" ..." if len(names) > 5 else "")
@@ -296,7 +324,11 @@ def evaluate(
         )
     if without:
         logger.warning("%d query image(s) have no positive and are left out", len(without))
-    k = min(max(ns[-1], int(pconf["k"])), len(db_names))
+    asked = ns
+    ns, left_out = split_recall_ns(asked, len(db_names))
+    if left_out:
+        logger.warning("%s", left_out["reason"])
+    k = min(max(asked[-1], int(pconf["k"])), len(db_names))  # predictions.tsv: all asked
     import torch
 
     scores, indices = topk(torch.from_numpy(q), torch.from_numpy(db), k)
@@ -311,6 +343,7 @@ def evaluate(
         "num_without_positive": len(without),
         "queries_without_positive": without,
         "num_database": len(db_names),
+        "recall_left_out": left_out,
         "ground_truth": gt.source,
         "settings": {
             "database": str(database_dir),
@@ -318,7 +351,7 @@ def evaluate(
             "extract": conf["extract"],
             "extract_overrides": dict(conf["extract_overrides"]),
             "positive_dist": float(conf["positive_dist"]),
-            "recall_at": ns,
+            "recall_at": asked,
             "weights": "(loaded model)" if model is not None else str(weights or "default"),
             "cache_dir": str(cache_dir),
         },

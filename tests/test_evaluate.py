@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from megaloc_sfm.evaluate import evaluate, first_positive_rank, recall_at_n
+from megaloc_sfm.evaluate import (
+    EvaluationError,
+    evaluate,
+    first_positive_rank,
+    format_recall_table,
+    recall_at_n,
+    split_recall_ns,
+)
 from megaloc_sfm.ground_truth import (
     GroundTruthError,
     latlon_to_local,
@@ -47,6 +54,17 @@ def test_recall_on_handmade_rankings() -> None:
     assert recall_at_n(padded, [np.array([2]), np.array([-1, 0])], (1, 3)) == {1: 50.0, 3: 50.0}
     with pytest.raises(ValueError, match="positive"):
         recall_at_n(ranked, [*positives[:3], np.array([], np.int64)])
+
+
+def test_recall_ns_not_smaller_than_the_database_are_left_out() -> None:
+    assert split_recall_ns([1, 5, 10, 20], 25) == ([1, 5, 10, 20], {})
+    kept, left = split_recall_ns([1, 5, 10, 20], 12)
+    assert kept == [1, 5, 10] and left["N"] == [20] and "12 database" in left["reason"]
+    # N equal to the database size retrieves every image: always 100%, left out too
+    kept, left = split_recall_ns([1, 5, 10, 20], 10)
+    assert kept == [1, 5] and left["N"] == [10, 20] and "R@10, R@20" in left["reason"]
+    with pytest.raises(EvaluationError, match="nothing to report"):
+        split_recall_ns([10, 20], 8)
 
 
 # ----------------------------------------------------------------------------- ground truth
@@ -185,9 +203,16 @@ def test_copied_queries_reach_full_recall(tmp_path: Path, data_dir: Path, fill_r
     )
     assert result["num_evaluated"] == 5 and result["num_database"] == 10
     assert result["recall"]["1"] == 100.0
+    # 10 database images: R@10 and R@20 would be 100% whatever the model; not reported
+    assert list(result["recall"]) == ["1", "5"]
+    assert result["recall_left_out"]["N"] == [10, 20]
+    assert result["settings"]["recall_at"] == [1, 5, 10, 20]
+    assert "R@10, R@20 left out" in format_recall_table(result)
 
 
-def test_corridor_end_to_end_cli(tmp_path: Path, data_dir: Path, fill_rule_weights: Path) -> None:
+def test_corridor_end_to_end_cli(
+    tmp_path: Path, data_dir: Path, fill_rule_weights: Path, capsys
+) -> None:
     from megaloc_sfm.cli.evaluate import main
 
     corridor = data_dir / "corridor"
@@ -222,10 +247,12 @@ def test_corridor_end_to_end_cli(tmp_path: Path, data_dir: Path, fill_rule_weigh
     ]
     assert main(argv) == 0
     res = json.loads(out.read_text())
-    assert list(res["recall"]) == ["1", "5", "10", "20"]
+    # 20 database images: R@20 would count every query, so it is left out, and said so
+    assert list(res["recall"]) == ["1", "5", "10"]
+    assert res["recall_left_out"]["N"] == [20] and "20 database" in res["recall_left_out"]["reason"]
+    assert "R@20 left out" in capsys.readouterr().out
     vals = list(res["recall"].values())
     assert all(0 <= v <= 100 for v in vals) and vals == sorted(vals)
-    assert vals[-1] == 100.0  # 20 database images: the positive is always in the top 20
     # each corridor query has a positive among every third reference within +-2 places
     assert res["num_evaluated"] == 20 and res["num_without_positive"] == 0
     pred = tmp_path / "predictions"
@@ -271,8 +298,6 @@ def test_utm_named_set_end_to_end(tmp_path: Path, data_dir: Path, fill_rule_mode
     assert res["queries_without_positive"] == [_utm_name(e0 + 20.0, n0 + 500.0)]
     assert res["recall"]["1"] == 100.0  # the copies find their originals, the only positives
     # 5 m: no query is within reach of any database image
-    from megaloc_sfm.evaluate import EvaluationError
-
     conf["positive_dist"] = 5.0
     with pytest.raises(EvaluationError, match="no query has a positive"):
         evaluate(conf, db_dir, q_dir, cache_dir=tmp_path / "cache", model=fill_rule_model)

@@ -189,7 +189,32 @@ def test_plot_reconstruction_topdown(tmp_path: Path) -> None:
     assert main(["reconstruction", "--model", str(tmp_path / "nope"), "--output", "x.png"]) == 1
 
 
-def test_viz_cli_rows_and_matrix(tmp_path: Path, data_dir: Path) -> None:
+def test_viz_modules_split_and_reexported() -> None:
+    from megaloc_sfm import viz_pairs
+
+    for name in ("pair_matrix", "plot_pair_matrix", "save_pair_rows", "visualize_pairs"):
+        assert getattr(viz, name) is getattr(viz_pairs, name) and name in viz.__all__
+    for module in (viz, viz_pairs):
+        assert len(Path(module.__file__).read_text().splitlines()) <= 400
+
+
+def test_viz_cli_every_option_has_help() -> None:
+    import argparse
+
+    from megaloc_sfm.cli.viz import build_parser
+
+    parser = build_parser()
+    subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(subs.choices) == {"rows", "matrix", "reconstruction"}
+    assert subs.help
+    for what, sub in subs.choices.items():
+        for action in sub._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help and action.help.strip(), f"{what} {action.option_strings}"
+
+
+def test_viz_cli_rows_and_matrix(tmp_path: Path, data_dir: Path, capsys) -> None:
     import h5py
 
     from megaloc_sfm.cli.viz import main
@@ -250,6 +275,19 @@ def test_viz_cli_rows_and_matrix(tmp_path: Path, data_dir: Path) -> None:
         )
         == 0
     )
-    assert len(list((both / "rows").glob("*.png"))) == 2 and (both / "pair_matrix.png").is_file()
+    # rows draws rows only (the matrix is `megaloc-viz matrix`), straight into --output
+    assert sorted(p.name for p in both.iterdir()) == [
+        viz.picture_name(0, names[0]),
+        viz.picture_name(1, names[1]),
+    ]
+    assert f"wrote 2 picture(s) to {both}" in capsys.readouterr().out
     assert _png(tmp_path / "m.png").shape == (840, 840, 3)
     assert main(["rows", "--images", str(root), "--output", str(tmp_path / "x")]) == 1
+    # k < 1 would draw query-only rows; nothing is written
+    for bad in (["--k", "0"], ["--k", "-2"], ["--num-queries", "0"]):
+        out_bad = tmp_path / "bad"
+        code = main(
+            ["rows", "--images", str(root), "--pairs", str(pairs), "--output", str(out_bad), *bad]
+        )
+        assert code == 1 and f"{bad[0]} must be at least 1" in capsys.readouterr().err
+        assert not out_bad.exists()

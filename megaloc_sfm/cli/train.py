@@ -13,6 +13,7 @@ configuration is written to ``OUTPUT/config.yaml``.
 from __future__ import annotations
 
 import argparse
+import re
 from collections.abc import Sequence
 
 from .common import add_common_args, run
@@ -35,7 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
         "datasets). Types: folders, gsv_cities, sf_xl, msls, colmap, posed",
     )
     p.add_argument("--iterations", type=int, help="training iterations")
-    p.add_argument("--places-per-batch", type=int, help="places per sub-batch (paper: 32)")
+    p.add_argument(
+        "--places-per-batch", type=int, help="places per sub-batch, at least 2 (paper: 32)"
+    )
     p.add_argument("--image-size", type=int, help="training image side (paper: 224)")
     p.add_argument("--lr", type=float, help="learning rate")
     p.add_argument("--device", help="auto (default), cpu or cuda")
@@ -73,11 +76,16 @@ def conf_from_args(args: argparse.Namespace) -> dict:
         quick["weights"] = args.weights
     if args.val:
         quick["val"] = {"root": args.val}
-    for layer in (quick, parse_dotlist(args.overrides)):
-        conf = _deep_update(conf, layer)
     from ..train.loop import default_conf
 
-    merged = merge_conf(default_conf, conf)  # fail early on unknown keys
+    overrides = parse_dotlist(args.overrides)
+    # fail early on unknown keys, naming where each came from
+    if args.config:
+        _check_keys(default_conf, conf, f"in {args.config}")
+    _check_keys(default_conf, overrides, "(from the command line)")
+    for layer in (quick, overrides):
+        conf = _deep_update(conf, layer)
+    merged = merge_conf(default_conf, conf)
     datasets = merged["datasets"]
     if not isinstance(datasets, list) or not all(isinstance(d, dict) for d in datasets):
         from ..config import ConfigError
@@ -87,6 +95,22 @@ def conf_from_args(args: argparse.Namespace) -> dict:
             "overrides only change entries that the config file already has)"
         )
     return conf
+
+
+def _check_keys(default: dict, layer: dict, where: str) -> None:
+    """Raise ConfigError for a key of ``layer`` that ``default`` lacks, as
+    ``unknown option 'train.foo' <where>; known options here: ...``."""
+    from ..config import ConfigError, merge_conf
+
+    try:
+        merge_conf(default, layer, where="conf")
+    except ConfigError as err:
+        message = re.sub(
+            r"^unknown option 'conf\.([^']*)'",
+            lambda m: f"unknown option '{m.group(1)}' {where}",
+            str(err),
+        )
+        raise ConfigError(message) from None
 
 
 def _deep_update(base, new):

@@ -20,7 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Draw retrieval rows (query + top-k), the pair matrix of a pairs file, or a "
         "top-down view of a reconstruction.",
     )
-    sub = p.add_subparsers(dest="what", required=True)
+    sub = p.add_subparsers(dest="what", required=True, metavar="WHAT", help="what to draw")
 
     rows = sub.add_parser("rows", help="query + top-k retrieved images, one PNG per query")
     rows.add_argument("--images", required=True, type=Path, help="image folder")
@@ -37,18 +37,28 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="pairs file: show each query's partners (ranked by --descriptors when given)",
     )
-    rows.add_argument("--output", required=True, type=Path, help="output folder")
-    rows.add_argument("--num-queries", type=int, default=8, help="queries drawn (evenly sampled)")
-    rows.add_argument("--k", type=int, default=5, help="retrieved images per row")
-    rows.add_argument("--tile-height", type=int, default=200, help="image height in pixels")
+    rows.add_argument(
+        "--output", required=True, type=Path, help="output folder (one PNG per query)"
+    )
+    rows.add_argument(
+        "--num-queries", type=int, default=8, help="queries drawn, evenly sampled (default 8)"
+    )
+    rows.add_argument(
+        "--k", type=int, default=5, help="retrieved images (or partners) per row, >= 1 (default 5)"
+    )
+    rows.add_argument(
+        "--tile-height", type=int, default=200, help="image height in pixels (default 200)"
+    )
 
     mat = sub.add_parser("matrix", help="adjacency matrix of a pairs file, sorted by name")
-    mat.add_argument("--pairs", required=True, type=Path)
-    mat.add_argument("--output", required=True, type=Path, help="PNG file")
+    mat.add_argument(
+        "--pairs", required=True, type=Path, help="pairs file, one 'name_a name_b' per line"
+    )
+    mat.add_argument("--output", required=True, type=Path, help="PNG file to write")
 
     rec = sub.add_parser("reconstruction", help="top-down plot of a COLMAP model")
     rec.add_argument("--model", required=True, type=Path, help="COLMAP model folder")
-    rec.add_argument("--output", required=True, type=Path, help="PNG file")
+    rec.add_argument("--output", required=True, type=Path, help="PNG file to write")
 
     for s in (rows, mat, rec):
         s.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -97,10 +107,18 @@ def _rows_from_descriptors(args: argparse.Namespace) -> list[Path]:
 def _body(args: argparse.Namespace) -> int:
     from .. import viz
 
+    if args.what == "rows":
+        for option, value, low in (
+            ("--k", args.k, 1),
+            ("--num-queries", args.num_queries, 1),
+            ("--tile-height", args.tile_height, 16),
+        ):
+            if value < low:
+                raise VizError(f"{option} must be at least {low}, got {value}")
     _free(args.output, args.overwrite)
     if args.what == "rows":
         if args.pairs is not None:
-            written = viz.visualize_pairs(
+            written = viz.save_pair_rows(
                 args.pairs,
                 args.images,
                 args.output,

@@ -8,6 +8,7 @@ repeated run sees the same images.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 
 import numpy as np
@@ -47,6 +48,25 @@ class SubBatches(torch.utils.data.Dataset):
         groups = self.draw(it)
         images = [resize_square(self.source.load(ref), self.size) for g in groups for ref in g]
         return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous()
+
+
+DEFAULT_MAX_WORKERS = 4
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_workers(requested: int | None, cap: int = DEFAULT_MAX_WORKERS) -> int:
+    """Loader processes: an explicit ``requested`` value as given; ``None`` (the default)
+    gives one per available CPU, at most ``cap``."""
+    if requested is None:
+        return min(cap, available_cpus())
+    return int(requested)
 
 
 def loader(data: SubBatches, start: int, workers: int) -> Iterator[torch.Tensor]:

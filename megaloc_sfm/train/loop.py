@@ -44,7 +44,7 @@ default_conf: dict[str, Any] = {
         "min_lr_ratio": 0.1,
         "grad_clip": None,  # max global gradient norm, None: no clipping
         "precision": "bf16",  # bf16 autocast on GPU; fp32 on CPU always
-        "num_workers": 4,
+        "num_workers": None,  # None: one per available CPU, at most 4
         "log_every": 10,
         "save_every": 1000,
     },
@@ -110,6 +110,31 @@ def coerce_numbers(conf: Any, default: Any, where: str = "conf") -> Any:
     return conf
 
 
+def check_batch_shape(tc: dict[str, Any]) -> None:
+    """Refuse sub-batch shapes that leave the multi-similarity loss nothing to learn from:
+    fewer than 2 places has no negatives, fewer than 2 images per place no positives."""
+    from ..config import ConfigError
+
+    for key, option, what in (
+        ("places_per_batch", "--places-per-batch", "the negatives come from the other places"),
+        ("images_per_place", None, "the positives come from the other images of a place"),
+    ):
+        value = tc[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 2:
+            named = f"{option} / train.{key}" if option else f"train.{key}"
+            raise ConfigError(
+                f"{named} must be an integer of at least 2, got {value!r}: {what} of a "
+                "sub-batch, so with fewer the loss is 0 and nothing is trained"
+            )
+    workers = tc["num_workers"]
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, int) or workers < 0
+    ):
+        raise ConfigError(
+            f"train.num_workers must be an integer >= 0 or null (one per CPU), got {workers!r}"
+        )
+
+
 def make_optimizer(params: list[torch.nn.Parameter], lr: float, weight_decay: float):
     """AdamW, with the fused kernel where the device has one (about 10x faster on the CPU)."""
     try:
@@ -137,7 +162,7 @@ def main(
     """Train MegaLoc per ``conf`` (merged on :data:`default_conf`) into ``output``; return it."""
     from ..weights import load_megaloc
     from .augment import TrainTransform
-    from .data import SubBatches, loader
+    from .data import SubBatches, loader, resolve_workers
     from .datasets import build_sources
     from .trainable import forward_train, set_trainable
     from .validate import ValidationSet
@@ -147,6 +172,7 @@ def main(
     if isinstance(conf["train"]["grad_clip"], str):
         conf["train"]["grad_clip"] = float(conf["train"]["grad_clip"])
     tc = conf["train"]
+    check_batch_shape(tc)
     output = Path(output)
     device = pick_device(conf["device"], 0)
     info = dist.setup(device.type)
@@ -209,7 +235,9 @@ def main(
         SubBatches(s, i, P, K, tc["image_size"], conf["seed"], info.rank, tc["iterations"])
         for i, s in enumerate(sources)
     ]
-    iters = [loader(d, step, tc["num_workers"]) for d in datas]
+    workers = resolve_workers(tc["num_workers"])
+    logger.debug("%d loader worker(s) per dataset", workers)
+    iters = [loader(d, step, workers) for d in datas]
     writer = _tensorboard(output) if info.is_main else None
     model.train()
     transform.train()
