@@ -1,0 +1,224 @@
+"""All-vs-all top-20 at scale: `megaloc-pairs --descriptors` against the compute floor.
+
+For each size N (default 10k, 20k, 50k, 100k) on synthetic unit-norm 8448-d
+descriptors written in hloc's HDF5 layout, every measurement runs in its own
+process (so each peak RSS, ``ru_maxrss``, belongs to that measurement alone
+and includes the Python + torch baseline, about 0.3 GB):
+
+- ``product``: the bare float32 similarity product ``X @ X.T`` in blocks with
+  no top-k (the compute floor; descriptors generated in memory, no file I/O);
+- ``direct``: hloc's way, the full N x N matrix then ``torch.topk`` (only
+  where the matrix takes under ``--direct-max-gb``);
+- ``read``: reading the HDF5 file alone (``list_names`` + ``read_descriptors``);
+- ``pairs-fp32`` / ``pairs-bf16``: the whole CLI run (read, top-k, write);
+  bf16's pairs are compared with fp32's;
+- with ``--faiss``: ``--index faiss`` runs (Flat, and an IVF/PQ factory) with
+  their recall of the exact top-20.
+
+    python benchmarks/retrieval_scale.py --sizes 10000 20000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DIM = 8448
+K = 20
+
+
+def descriptors(n: int, seed: int = 0):
+    """Unit-norm float32 ``[n, DIM]`` (generated in blocks to keep the peak low)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    x = torch.empty(n, DIM)
+    for s in range(0, n, 4096):
+        b = torch.randn(min(4096, n - s), DIM, generator=g)
+        x[s : s + len(b)] = b / b.norm(dim=1, keepdim=True)
+    return x
+
+
+def write_h5(path: Path, n: int) -> float:
+    import h5py
+
+    x = descriptors(n).numpy()
+    t = time.perf_counter()
+    with h5py.File(path, "w", libver="latest") as f:
+        for i in range(n):
+            g = f.create_group(f"img{i:06d}.jpg")
+            g.create_dataset("global_descriptor", data=x[i])
+            g.create_dataset("image_size", data=[640, 480])
+    return time.perf_counter() - t
+
+
+def child(kind: str, n: int, h5: str, out: str, extra: list[str]) -> dict:
+    import torch
+
+    from megaloc_sfm.retrieval import block_sizes
+
+    res: dict = {}
+    if kind == "product":
+        x = descriptors(n)
+        qb, db = block_sizes(n, n, 512)
+        buf = torch.empty(qb * db)
+        t = time.perf_counter()
+        for q0 in range(0, n, qb):
+            for d0 in range(0, n, db):
+                a, b = x[q0 : q0 + qb], x[d0 : d0 + db]
+                torch.mm(a, b.T, out=buf[: len(a) * len(b)].view(len(a), len(b)))
+        res["s"] = time.perf_counter() - t
+    elif kind == "direct":
+        x = descriptors(n)
+        t = time.perf_counter()
+        S = x @ x.T
+        S.fill_diagonal_(-float("inf"))
+        torch.topk(S, K, dim=1)
+        res["s"] = time.perf_counter() - t
+    elif kind == "read":
+        from megaloc_sfm.io.h5 import list_names, read_descriptors
+
+        t = time.perf_counter()
+        read_descriptors(h5, list_names(h5))
+        res["s"] = time.perf_counter() - t
+    elif kind == "pairs":
+        from megaloc_sfm.cli.pairs import main
+
+        t = time.perf_counter()
+        argv = ["--descriptors", h5, "--num", str(K), "--output", out, "--overwrite", *extra]
+        res["rc"] = main(argv)
+        res["s"] = time.perf_counter() - t
+    res["peak_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    return res
+
+
+def spawn(kind: str, n: int, h5: Path, out: Path, extra: list[str] = ()) -> dict:
+    cmd = [sys.executable, __file__, "--child", kind, "--n", str(n), "--h5", str(h5)]
+    cmd += ["--out", str(out), "--", *extra]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ})
+    if proc.returncode:
+        raise RuntimeError(f"{kind} failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def agreement(a: Path, b: Path) -> float:
+    """Fraction of queries whose partner lists are identical in order (the files' pairs)."""
+    from megaloc_sfm.io.pairs import read_pairs
+
+    def rows(p):
+        out: dict[str, list[str]] = {}
+        for q, d in read_pairs(p):
+            out.setdefault(q, []).append(d)
+        return out
+
+    ra, rb = rows(a), rows(b)
+    return sum(ra[q] == rb.get(q) for q in ra) / max(1, len(ra))
+
+
+def recall(exact: Path, approx: Path) -> float:
+    """Mean fraction of the exact partners (unordered pairs) that the approximate file has."""
+    from megaloc_sfm.io.pairs import read_pairs
+
+    e = {frozenset(p) for p in read_pairs(exact)}
+    a = {frozenset(p) for p in read_pairs(approx)}
+    return len(e & a) / max(1, len(e))
+
+
+def bench(n: int, work: Path, args: argparse.Namespace) -> dict:
+    h5 = work / f"feats{n}.h5"
+    row: dict = {"n": n, "desc_gb": n * DIM * 4 / 2**30}
+    row["write_h5_s"] = write_h5(h5, n)
+    fp32, bf16 = work / f"fp32_{n}.txt", work / f"bf16_{n}.txt"
+    runs = {
+        "product": ("product", fp32, []),
+        "direct": ("direct", fp32, []),
+        "read": ("read", fp32, []),
+        "pairs-fp32": ("pairs", fp32, []),
+        "pairs-bf16": ("pairs", bf16, ["--precision", "bf16"]),
+    }
+    if n * n * 4 / 2**30 > args.direct_max_gb:
+        del runs["direct"]
+    # interleaved repeats, fastest kept: the machine is shared, so one slow run
+    # says more about the neighbours than about the code
+    for _ in range(args.repeat):
+        for key, (kind, out, extra) in runs.items():
+            r = spawn(kind, n, h5, out, extra)
+            if key not in row or r["s"] < row[key]["s"]:
+                row[key] = r
+    row["bf16_agreement"] = agreement(fp32, bf16)
+    if args.faiss:
+        for name, fac in (("faiss-flat", "Flat"), ("faiss-ivfpq", args.faiss_factory)):
+            out = work / f"{name}_{n}.txt"
+            extra = ["--index", "faiss", "--faiss-factory", fac, "--nprobe", str(args.nprobe)]
+            row[name] = spawn("pairs", n, h5, out, extra)
+            row[name]["recall"] = recall(fp32, out)
+    h5.unlink()
+    return row
+
+
+def report(row: dict) -> None:
+    floor = row["product"]["s"]
+    limit = 3 * row["desc_gb"] + 0.5
+    print(
+        f"\nN={row['n']}: descriptors {row['desc_gb']:.2f} GB float32, memory target {limit:.2f} GB"
+    )
+    print(f"  writing the h5 (setup, not timed): {row['write_h5_s']:.1f} s")
+    for key in (
+        "product",
+        "direct",
+        "read",
+        "pairs-fp32",
+        "pairs-bf16",
+        "faiss-flat",
+        "faiss-ivfpq",
+    ):
+        if key in row:
+            r = row[key]
+            extra = f", recall {r['recall']:.4f}" if "recall" in r else ""
+            print(
+                f"  {key:12s} {r['s']:8.2f} s  = {r['s'] / floor:5.2f} x product   "
+                f"peak RSS {r['peak_gb']:.2f} GB = {r['peak_gb'] / limit:.2f} x target{extra}"
+            )
+    print(f"  bf16 pairs identical to fp32 for {100 * row['bf16_agreement']:.2f}% of queries")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--sizes", type=int, nargs="+", default=[10_000, 20_000, 50_000, 100_000])
+    p.add_argument("--direct-max-gb", type=float, default=4.0)
+    p.add_argument("--repeat", type=int, default=2, help="runs per measurement (fastest kept)")
+    p.add_argument("--faiss", action="store_true", help="also time --index faiss (needs faiss)")
+    p.add_argument("--faiss-factory", default="IVF1024,PQ64")
+    p.add_argument("--nprobe", type=int, default=32)
+    p.add_argument("--workdir", type=Path, default=None)
+    p.add_argument("--json", type=Path, help="also write the results here")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    p.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--h5", help=argparse.SUPPRESS)
+    p.add_argument("--out", help=argparse.SUPPRESS)
+    p.add_argument("extra", nargs="*", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.child:
+        print(json.dumps(child(args.child, args.n, args.h5, args.out, args.extra)))
+        return
+    import torch
+
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs")
+    rows = []
+    with tempfile.TemporaryDirectory(dir=args.workdir) as tmp:
+        for n in args.sizes:
+            rows.append(bench(n, Path(tmp), args))
+            report(rows[-1])
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

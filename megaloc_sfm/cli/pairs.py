@@ -1,0 +1,178 @@
+"""megaloc-pairs: image pairs for hloc/COLMAP from MegaLoc descriptors.
+
+megaloc-pairs --images DIR --num 20 [--output pairs.txt] [--descriptors FILE.h5]
+megaloc-pairs --descriptors FILE.h5 --num 20 --output pairs.txt
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+from .. import pairs as stage
+from ..config import parse_dotlist
+from ..errors import UserError
+from .common import add_common_args, run
+
+logger = logging.getLogger("megaloc_sfm.cli.pairs")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="megaloc-pairs",
+        description="Write the image pairs a 3D pipeline should match ('name_a name_b' per "
+        "line, each query's partners by decreasing MegaLoc similarity), extracting the "
+        "descriptors that are missing.",
+    )
+    src = p.add_argument_group("inputs")
+    src.add_argument("--images", type=Path, help="image folder (searched recursively)")
+    src.add_argument("--image-list", type=Path, help="restrict --images to the names in this file")
+    src.add_argument(
+        "--descriptors",
+        type=Path,
+        help="query descriptors (hloc HDF5). With --images: completed there; default "
+        "global-feats-<preset>.h5 next to --output",
+    )
+    src.add_argument("--output", type=Path, help="pairs file (default pairs-megaloc-top<K>.txt)")
+    src.add_argument("--overwrite", action="store_true", help="replace an existing pairs file")
+    src.add_argument("--conf", default="megaloc", help="extraction preset (default megaloc)")
+    src.add_argument("--resize-max", type=int, help="extraction: long side N (preset megaloc-maxN)")
+    sel = p.add_argument_group("selection (hloc's pairs_from_retrieval)")
+    sel.add_argument("--num", type=int, default=20, help="partners per query (default 20)")
+    sel.add_argument("--query-prefix", nargs="+", help="queries: names starting with any of these")
+    sel.add_argument("--query-list", type=Path, help="queries: names listed in this file")
+    sel.add_argument("--db-prefix", nargs="+", help="database: names starting with any of these")
+    sel.add_argument("--db-list", type=Path, help="database: names listed in this file")
+    sel.add_argument("--db-model", type=Path, help="database: images of this COLMAP model")
+    sel.add_argument("--db-descriptors", type=Path, nargs="+", help="database descriptor file(s)")
+    sel.add_argument("--min-score", type=float, help="drop partners scoring below this")
+    sel.add_argument(
+        "--unique",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="drop the reverse duplicate of a pair (default: on when queries = database)",
+    )
+    sel.add_argument(
+        "--sequential",
+        type=int,
+        default=0,
+        metavar="W",
+        help="also pair each query with its W successors (sorted names, per sub-folder)",
+    )
+    eng = p.add_argument_group("search")
+    eng.add_argument("--index", choices=("torch", "faiss"), default="torch")
+    eng.add_argument(
+        "--faiss-factory",
+        default="Flat",
+        help="faiss index_factory string: Flat (exact), IVF1024,Flat or IVF1024,PQ64 (approximate)",
+    )
+    eng.add_argument("--nprobe", type=int, default=32, help="IVF lists searched (approximate)")
+    eng.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    eng.add_argument("--memory-budget", type=float, default=512, help="MB per score block")
+    eng.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="pairs conf overrides")
+    p.add_argument(
+        "--visualize",
+        type=Path,
+        metavar="DIR",
+        help="also draw retrieval rows for a sample of queries and the pair matrix in DIR "
+        "(megaloc_sfm.viz; needs --images)",
+    )
+    add_common_args(p, weights=True)
+    return p
+
+
+def _pairs_conf(args: argparse.Namespace) -> dict:
+    conf = {
+        "num": args.num,
+        "min_score": args.min_score,
+        "unique": args.unique,
+        "sequential": args.sequential,
+        "index": args.index,
+        "faiss_factory": args.faiss_factory,
+        "nprobe": args.nprobe,
+        "precision": args.precision,
+        "memory_budget_mb": args.memory_budget,
+        "device": args.device,
+    }
+    conf.update(parse_dotlist(args.set))
+    return stage.get_conf(conf)
+
+
+def _extract(args: argparse.Namespace, descriptors: Path) -> tuple[list[str], int]:
+    """Complete ``descriptors`` with the images of ``--images``; (usable names, failures)."""
+    from ..extract import get_conf
+    from ..extract import run as extract_run
+    from ..io.images import list_images
+
+    names = list_images(args.images, args.image_list)
+    conf = get_conf(f"megaloc-max{args.resize_max}" if args.resize_max else args.conf)
+    if args.device != "auto":
+        conf["device"] = args.device
+    report = extract_run(
+        conf, args.images, descriptors, image_list=args.image_list, weights=args.weights
+    )
+    if report.failed:
+        logger.error("%d image(s) could not be read and get no pairs", len(report.failed))
+    return [n for n in names if n not in report.failed], len(report.failed)
+
+
+def _visualize(args: argparse.Namespace, pairs_path: Path, descriptors: Path) -> None:
+    """Hook to megaloc_sfm.viz: retrieval rows for a sample of queries and the pair matrix."""
+    if args.images is None:
+        raise UserError("--visualize needs --images (the pictures to draw)")
+    from .. import viz
+
+    written = viz.visualize_pairs(pairs_path, args.images, args.visualize, descriptors=descriptors)
+    logger.info("Drew %d picture(s) in %s", len(written), args.visualize)
+
+
+def body(args: argparse.Namespace) -> int:
+    if args.images is None and args.descriptors is None:
+        raise UserError("give --images DIR (extracts what is missing) or --descriptors FILE.h5")
+    if args.image_list is not None and args.images is None:
+        raise UserError("--image-list needs --images")
+    conf = _pairs_conf(args)
+    output = args.output
+    if output is None:
+        base = args.descriptors.parent if args.descriptors is not None else Path.cwd()
+        output = base / stage.output_name(conf)
+    if output.exists() and not args.overwrite:
+        raise UserError(f"pairs file {output} exists; pass --overwrite or another --output")
+    descriptors = args.descriptors
+    pool, failed = None, 0
+    if args.images is not None:
+        if descriptors is None:
+            from ..extract import get_conf
+
+            preset = f"megaloc-max{args.resize_max}" if args.resize_max else args.conf
+            descriptors = output.parent / f"{get_conf(preset)['output']}.h5"
+        descriptors.parent.mkdir(parents=True, exist_ok=True)
+        pool, failed = _extract(args, descriptors)
+    ret = stage.retrieve(
+        conf, descriptors, query_pool=pool, query_prefix=args.query_prefix,
+        query_list=args.query_list, db_prefix=args.db_prefix, db_list=args.db_list,
+        db_model=args.db_model, db_descriptors=args.db_descriptors,
+    )  # fmt: skip
+    pairs = stage.build_pairs(ret, conf)
+    if not pairs:
+        raise UserError(
+            f"no pair found (a single image, or --min-score too high); {output} not written"
+        )
+    from ..io.pairs import write_pairs
+
+    write_pairs(output, pairs, overwrite=args.overwrite, check=False)
+    logger.info("Wrote %d pairs for %d query(s) to %s", len(pairs), len(ret.query_names), output)
+    if args.visualize is not None:
+        _visualize(args, output, descriptors)
+    return 1 if failed else 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(build_parser(), body, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

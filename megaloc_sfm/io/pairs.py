@@ -1,0 +1,95 @@
+"""Pairs files as hloc and COLMAP read them: one ``name_a name_b`` per line.
+
+Names are image paths relative to the image folder (posix). Both tools split
+lines on whitespace, so names that contain whitespace are refused. Image
+lists (``--query-list``/``--db-list``) follow hloc's ``parse_image_list``: the
+first token of each non-empty line, ``#`` lines ignored (camera parameters
+after the name are allowed).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from ..errors import UserError
+
+
+class PairsFileError(UserError, ValueError):
+    """A pairs or image-list file that is missing, malformed, or cannot be written."""
+
+
+def _show(names: Sequence[str], n: int = 10) -> str:
+    return ", ".join(repr(x) for x in names[:n]) + (" ..." if len(names) > n else "")
+
+
+def check_pair_names(names: Iterable[str], where: str) -> None:
+    """Raise PairsFileError listing names that a pairs file cannot hold (whitespace, empty)."""
+    bad = sorted({n for n in names if not n or any(c.isspace() for c in n)})
+    if bad:
+        raise PairsFileError(
+            f"{len(bad)} image name(s) from {where} are empty or contain whitespace, which pairs "
+            f"files cannot hold (hloc and COLMAP split on spaces): {_show(bad)}"
+        )
+
+
+def write_pairs(
+    path: str | Path,
+    pairs: Sequence[tuple[str, str]],
+    overwrite: bool = False,
+    check: bool = True,
+) -> Path:
+    """Write ``name_a name_b`` lines atomically (a temporary file renamed into place).
+
+    Raises PairsFileError when ``path`` exists and ``overwrite`` is False, or
+    (with ``check``) when a name cannot be written.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise PairsFileError(f"pairs file {path} exists; pass --overwrite or another --output")
+    if check:
+        check_pair_names({n for p in pairs for n in p}, "the pairs")
+    if path.parent and not path.parent.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write("".join(f"{a} {b}\n" for a, b in pairs))
+        tmp.replace(path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise PairsFileError(f"cannot write pairs file {path}: {err}") from err
+    return path
+
+
+def read_pairs(path: str | Path) -> list[tuple[str, str]]:
+    """The pairs of a file (blank and ``#`` lines ignored); PairsFileError on bad lines."""
+    path = Path(path)
+    if not path.is_file():
+        raise PairsFileError(f"pairs file not found: {path}")
+    pairs = []
+    for no, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise PairsFileError(f"{path}:{no}: expected 'name_a name_b', got {line!r}")
+        pairs.append((parts[0], parts[1]))
+    return pairs
+
+
+def read_image_list(path: str | Path) -> list[str]:
+    """Names of an hloc image list: the first token per line, in file order, deduplicated."""
+    path = Path(path)
+    if not path.is_file():
+        raise PairsFileError(f"image list not found: {path}")
+    names: dict[str, None] = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            names.setdefault(line.split()[0], None)
+    if not names:
+        raise PairsFileError(f"image list {path} names no image")
+    return list(names)

@@ -1,0 +1,314 @@
+"""Image pairs from global descriptors (hloc's ``pairs_from_retrieval``, at scale).
+
+Queries come from ``descriptors``, the database from ``db_descriptors``
+(default: the same file), both narrowed like hloc: a name prefix (one or
+several), a list file, or — for the database — the images registered in a
+COLMAP reconstruction (``db_model``). Each query gets its ``num`` most
+similar database images, never itself, in decreasing similarity. With
+``unique`` (default when queries and database are the same set) the reverse
+duplicate of a pair is dropped; ``sequential`` adds temporal neighbours.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .config import ConfigError, merge_conf
+from .errors import UserError
+from .io.h5 import list_names, read_descriptors
+from .io.pairs import check_pair_names, read_image_list, write_pairs
+from .retrieval import TopkStats, topk
+
+logger = logging.getLogger(__name__)
+
+default_conf: dict[str, Any] = {
+    "output": "pairs-megaloc",
+    "num": 20,
+    "min_score": None,
+    "unique": None,  # None: when queries and database are the same set
+    "sequential": 0,
+    "index": "torch",  # torch | faiss
+    "faiss_factory": "Flat",  # faiss.index_factory string, e.g. "IVF1024,Flat", "IVF1024,PQ64"
+    "nprobe": 32,
+    "precision": "fp32",  # fp32 | bf16 (torch index)
+    "memory_budget_mb": 512,
+    "device": "auto",
+}
+confs: dict[str, dict[str, Any]] = {
+    "megaloc-top20": merge_conf(default_conf, {"num": 20}),
+    "megaloc-top50": merge_conf(default_conf, {"num": 50}),
+    "megaloc-top10-seq5": merge_conf(default_conf, {"num": 10, "sequential": 5}),
+}
+
+
+class PairsError(UserError, ValueError):
+    """A query/database selection or setting that cannot give pairs."""
+
+
+def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """A preset by name, or a dict merged strictly onto ``default_conf``."""
+    if conf is None:
+        return copy.deepcopy(default_conf)
+    if isinstance(conf, str):
+        if conf not in confs:
+            raise ConfigError(f"unknown pairs preset '{conf}'; known: {', '.join(confs)}")
+        return copy.deepcopy(confs[conf])
+    out = merge_conf(default_conf, conf)
+    if out["index"] not in ("torch", "faiss"):
+        raise ConfigError(f"conf.index must be 'torch' or 'faiss', not {out['index']!r}")
+    if out["precision"] not in ("fp32", "bf16"):
+        raise ConfigError(f"conf.precision must be 'fp32' or 'bf16', not {out['precision']!r}")
+    if int(out["num"]) < 0 or int(out["sequential"]) < 0:
+        raise ConfigError("conf.num and conf.sequential must be >= 0")
+    if int(out["num"]) == 0 and int(out["sequential"]) == 0:
+        raise ConfigError("nothing to do: conf.num and conf.sequential are both 0")
+    return out
+
+
+def output_name(conf: Mapping[str, Any]) -> str:
+    """The pairs file name, e.g. ``pairs-megaloc-top20.txt`` (``-seq5`` with sequential)."""
+    name = f"{conf['output']}-top{int(conf['num'])}"
+    if int(conf["sequential"]):
+        name += f"-seq{int(conf['sequential'])}"
+    return name + ".txt"
+
+
+def _select(
+    pool: Sequence[str],
+    prefix: str | Sequence[str] | None,
+    names: str | Path | Sequence[str] | None,
+    role: str,
+    where: str,
+) -> list[str]:
+    """hloc's ``parse_names``: a prefix filter over ``pool``, else a list, else the pool."""
+    if prefix is not None:
+        pre = (prefix,) if isinstance(prefix, str) else tuple(prefix)
+        out = [n for n in pool if n.startswith(pre)]
+        if not out:
+            raise PairsError(
+                f"no {role} image in {where} starts with {', '.join(map(repr, pre))} "
+                f"(--{role}-prefix); names look like {', '.join(map(repr, pool[:3]))}"
+            )
+        return out
+    if names is not None:
+        if isinstance(names, str | Path):
+            out = read_image_list(names)
+        else:
+            out = list(dict.fromkeys(names))
+        missing = sorted(set(out) - set(pool))
+        if missing:
+            shown = ", ".join(map(repr, missing[:5])) + (" ..." if len(missing) > 5 else "")
+            raise PairsError(
+                f"{len(missing)} {role} image(s) of --{role}-list are not in {where}: {shown}"
+            )
+        if not out:
+            raise PairsError(f"the {role} list names no image")
+        return out
+    if not pool:
+        raise PairsError(f"no {role} image: {where} holds no descriptor")
+    return list(pool)
+
+
+def model_names(path: str | Path) -> list[str]:
+    """Names of the images registered in a COLMAP reconstruction (folder of .bin/.txt files)."""
+    import pycolmap
+
+    path = Path(path)
+    if not path.is_dir():
+        raise PairsError(f"--db-model: reconstruction folder not found: {path}")
+    try:
+        rec = pycolmap.Reconstruction(str(path))
+    except Exception as err:  # pycolmap raises plain RuntimeError/ValueError
+        raise PairsError(f"--db-model: cannot read a COLMAP model in {path}: {err}") from err
+    names = sorted(rec.images[i].name for i in rec.reg_image_ids())
+    if not names:
+        raise PairsError(f"--db-model: the reconstruction in {path} has no registered image")
+    return names
+
+
+@dataclass
+class Retrieval:
+    """Top-k result: ``indices [Nq, k]`` into ``db_names`` (-1 = none), ``scores [Nq, k]``."""
+
+    query_names: list[str]
+    db_names: list[str]
+    scores: np.ndarray
+    indices: np.ndarray
+
+
+def _paths(p: str | Path | Sequence[str | Path]) -> list[Path]:
+    return [Path(p)] if isinstance(p, str | Path) else [Path(x) for x in p]
+
+
+def retrieve(
+    conf: Mapping[str, Any],
+    descriptors: str | Path | Sequence[str | Path],
+    *,
+    query_pool: Sequence[str] | None = None,
+    query_prefix: str | Sequence[str] | None = None,
+    query_list: str | Path | Sequence[str] | None = None,
+    db_prefix: str | Sequence[str] | None = None,
+    db_list: str | Path | Sequence[str] | None = None,
+    db_model: str | Path | None = None,
+    db_descriptors: str | Path | Sequence[str | Path] | None = None,
+    progress: bool = True,
+) -> Retrieval:
+    """Select queries and database like hloc and run the top-k (see module doc).
+
+    ``query_pool`` restricts the names taken from ``descriptors`` (and the
+    database when ``db_descriptors`` is None), e.g. to the images of a folder.
+    """
+    conf = get_conf(conf)
+    qfiles = _paths(descriptors)
+    dfiles = qfiles if db_descriptors is None else _paths(db_descriptors)
+    qwhere = ", ".join(map(str, qfiles))
+    dwhere = ", ".join(map(str, dfiles))
+    qpool = sorted({n for f in qfiles for n in list_names(f)})
+    dpool = qpool if db_descriptors is None else sorted({n for f in dfiles for n in list_names(f)})
+    if query_pool is not None:
+        keep = set(query_pool)
+        qpool = [n for n in qpool if n in keep]
+        if db_descriptors is None:
+            dpool = qpool
+    queries = _select(qpool, query_prefix, query_list, "query", qwhere)
+    if db_model is not None:
+        db = model_names(db_model)
+        missing = sorted(set(db) - set(dpool))
+        if missing:
+            raise PairsError(
+                f"{len(missing)} image(s) of the reconstruction {db_model} have no descriptor "
+                f"in {dwhere}: {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}"
+            )
+    else:
+        db = _select(dpool, db_prefix, db_list, "db", dwhere)
+    check_pair_names([*queries, *db], f"{qwhere} / {dwhere}")
+
+    # one read when both sides come from the same files: database first, then
+    # the queries that are not in it, so the database is a view of the array
+    dpos = {n: i for i, n in enumerate(db)}
+    if db_descriptors is None:
+        extra = [n for n in queries if n not in dpos]
+        _, X = read_descriptors(qfiles, db + extra)
+        db_x = X[: len(db)]
+        pos = {**dpos, **{n: len(db) + i for i, n in enumerate(extra)}}
+        qi = np.array([pos[n] for n in queries])
+        same_order = len(qi) <= len(db) and np.array_equal(qi, np.arange(len(qi)))
+        q_x = X[: len(qi)] if same_order else X[qi]
+    else:
+        _, db_x = read_descriptors(dfiles, db)
+        _, q_x = read_descriptors(qfiles, queries)
+    if not np.isfinite(db_x).all() or not np.isfinite(q_x).all():
+        raise PairsError(f"descriptors in {qwhere} / {dwhere} hold NaN or infinite values")
+
+    num = int(conf["num"])
+    exclude = torch.tensor([dpos.get(n, -1) for n in queries], dtype=torch.long)
+    overlap = bool((exclude >= 0).any())
+    avail = len(db) - (1 if overlap else 0)
+    if num > avail:
+        logger.warning(
+            "--num %d is more than the %d database image(s) available per query; using %d",
+            num,
+            avail,
+            avail,
+        )
+        num = avail
+    logger.info("Retrieving top-%d of %d database image(s) for %d query(s)", num, len(db), len(q_x))
+    q_t, d_t = torch.from_numpy(q_x), torch.from_numpy(db_x)
+    min_score = None if conf["min_score"] is None else float(conf["min_score"])
+    if num <= 0:
+        scores = torch.zeros((len(queries), 0))
+        idx = torch.zeros((len(queries), 0), dtype=torch.long)
+    elif conf["index"] == "faiss":
+        from .retrieval_faiss import faiss_topk
+
+        scores, idx = faiss_topk(
+            q_t, d_t, num, exclude=exclude, min_score=min_score,
+            factory=conf["faiss_factory"], nprobe=int(conf["nprobe"]), progress=progress,
+        )  # fmt: skip
+    else:
+        device = None if conf["device"] == "auto" else conf["device"]
+        stats = TopkStats()
+        scores, idx = topk(
+            q_t, d_t, num, exclude=exclude, min_score=min_score,
+            memory_budget_mb=float(conf["memory_budget_mb"]), device=device,
+            precision=conf["precision"], progress=progress, stats=stats,
+        )  # fmt: skip
+        if stats.recomputed:
+            logger.info("bf16: %d query(s) recomputed in float32", stats.recomputed)
+    return Retrieval(list(queries), list(db), scores.numpy(), idx.numpy())
+
+
+def unique_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Keep the first of ``(a, b)`` and ``(b, a)``, in order (pure)."""
+    if not pairs:
+        return []
+    ids: dict[str, int] = {}
+    a = np.array([ids.setdefault(x, len(ids)) for x, _ in pairs], dtype=np.int64)
+    b = np.array([ids.setdefault(y, len(ids)) for _, y in pairs], dtype=np.int64)
+    key = np.minimum(a, b) * len(ids) + np.maximum(a, b)
+    _, first = np.unique(key, return_index=True)
+    return [pairs[i] for i in np.sort(first)]
+
+
+def sequential_pairs(names: Sequence[str], window: int) -> list[tuple[str, str]]:
+    """Each image with its ``window`` successors in sorted order, within its sub-folder (pure)."""
+    by_dir: dict[str, list[str]] = {}
+    for n in sorted(set(names)):
+        by_dir.setdefault(n.rsplit("/", 1)[0] if "/" in n else "", []).append(n)
+    out = []
+    for group in by_dir.values():
+        for i, a in enumerate(group):
+            out.extend((a, b) for b in group[i + 1 : i + 1 + window])
+    return out
+
+
+def build_pairs(ret: Retrieval, conf: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """Pairs in query order, partners by decreasing score; then unique and sequential rules."""
+    db = np.array(ret.db_names, dtype=object)
+    pairs: list[tuple[str, str]] = []
+    for q, row in zip(ret.query_names, ret.indices, strict=True):
+        pairs.extend((q, b) for b in db[row[row >= 0]])
+    unique = conf["unique"]
+    if unique is None:
+        unique = set(ret.query_names) == set(ret.db_names)
+    if unique:
+        pairs = unique_pairs(pairs)
+    window = int(conf["sequential"])
+    if window:
+        seen = {frozenset(p) for p in pairs}
+        extra = [p for p in sequential_pairs(ret.query_names, window) if frozenset(p) not in seen]
+        logger.info("Adding %d sequential pair(s) (window %d)", len(extra), window)
+        pairs.extend(extra)
+    return pairs
+
+
+def main(
+    conf: str | Mapping[str, Any] | None,
+    descriptors: str | Path | Sequence[str | Path],
+    output: str | Path,
+    *,
+    overwrite: bool = False,
+    **selection: Any,
+) -> Path:
+    """Write the pairs of :func:`retrieve` (``selection``: its keyword arguments) to ``output``."""
+    conf = get_conf(conf)
+    output = Path(output)
+    if output.exists() and not overwrite:
+        raise PairsError(f"pairs file {output} exists; pass --overwrite or another --output")
+    ret = retrieve(conf, descriptors, **selection)
+    pairs = build_pairs(ret, conf)
+    if not pairs:
+        raise PairsError(
+            f"no pair found (min_score too high, or a single image?); nothing written to {output}"
+        )
+    write_pairs(output, pairs, overwrite=overwrite, check=False)
+    logger.info("Wrote %d pairs to %s", len(pairs), output)
+    return output

@@ -1,0 +1,121 @@
+"""Top-k through FAISS (optional: ``pip install faiss-cpu``), same contract as ``retrieval.topk``.
+
+``factory="Flat"`` is an exact inner-product search. IVF/PQ strings
+(``"IVF1024,Flat"``, ``"IVF1024,PQ64"``, see ``faiss.index_factory``) are
+approximate: the index is trained on (a sample of) the database and searched
+with ``nprobe`` lists; ``benchmarks/retrieval_scale.py --faiss`` measures
+their recall against the exact result.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .errors import UserError
+
+logger = logging.getLogger(__name__)
+
+
+class FaissMissingError(UserError, ImportError):
+    """``--index faiss`` without the faiss package."""
+
+
+def import_faiss():
+    """The faiss module, or FaissMissingError saying how to install it."""
+    try:
+        import faiss
+    except ImportError as err:
+        raise FaissMissingError(
+            "--index faiss needs the faiss package: pip install faiss-cpu (or faiss-gpu), "
+            "or use the default --index torch"
+        ) from err
+    return faiss
+
+
+def build_index(db: np.ndarray, factory: str = "Flat", nprobe: int = 32, seed: int = 0):
+    """A FAISS inner-product index over ``db`` (float32 ``[Nd, D]``), trained if needed."""
+    faiss = import_faiss()
+    try:
+        index = faiss.index_factory(db.shape[1], factory, faiss.METRIC_INNER_PRODUCT)
+    except RuntimeError as err:
+        raise UserError(f"invalid --faiss-factory {factory!r}: {str(err).splitlines()[0]}") from err
+    if not index.is_trained:
+        nlist = faiss.extract_index_ivf(index).nlist if "IVF" in factory else 1
+        ntrain = min(len(db), max(256 * 64, 64 * nlist))
+        sample = db
+        if ntrain < len(db):
+            sample = db[np.sort(np.random.default_rng(seed).choice(len(db), ntrain, replace=False))]
+        logger.info("Training FAISS %s on %d vectors", factory, len(sample))
+        index.train(np.ascontiguousarray(sample))
+    index.add(np.ascontiguousarray(db))
+    if "IVF" in factory:
+        faiss.ParameterSpace().set_index_parameter(index, "nprobe", int(nprobe))
+    return index
+
+
+def faiss_topk(
+    query: torch.Tensor,
+    db: torch.Tensor,
+    k: int,
+    *,
+    exclude: torch.Tensor | None = None,
+    min_score: float | None = None,
+    factory: str = "Flat",
+    nprobe: int = 32,
+    batch: int = 4096,
+    progress: bool = False,
+    index=None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Like :func:`megaloc_sfm.retrieval.topk`, searched with a FAISS index.
+
+    Returns ``(scores [Nq, k], indices [Nq, k])``, rows by decreasing score
+    (ties by lower index), ``-inf``/``-1`` where fewer than ``k`` remain.
+    """
+    q = np.ascontiguousarray(query.float().numpy())
+    d = np.ascontiguousarray(db.float().numpy())
+    Nq, k = len(q), min(int(k), len(d))
+    ex = None if exclude is None else exclude.reshape(Nq, -1).long().numpy()
+    extra = 0 if ex is None else ex.shape[1]
+    kk = min(len(d), k + extra)
+    index = build_index(d, factory, nprobe) if index is None else index
+    out_v = np.full((Nq, k), -math.inf, np.float32)
+    out_i = np.full((Nq, k), -1, np.int64)
+    for s in tqdm(range(0, Nq, batch), desc="faiss", unit="block", disable=not progress):
+        rows = np.arange(s, min(s + batch, Nq))
+        width = kk
+        while rows.size:
+            v, i, last = _search(index, q[rows], width, None if ex is None else ex[rows], min_score)
+            out_v[rows], out_i[rows] = v[:, :k], i[:, :k]
+            # FAISS cuts ties at its k-th result arbitrarily: where the last result
+            # returned ties with the k-th kept one, search those rows wider
+            if width >= len(d):
+                break
+            rows = rows[np.isfinite(v[:, k - 1]) & (last == v[:, k - 1])]
+            width = min(len(d), 2 * width)
+    return torch.from_numpy(out_v), torch.from_numpy(out_i)
+
+
+def _search(index, q: np.ndarray, width: int, ex: np.ndarray | None, min_score: float | None):
+    """One search of ``width`` results; rows sorted (score desc, index asc), invalid = -inf/-1.
+
+    Also returns the raw score of the last result FAISS returned per row.
+    """
+    v, i = index.search(q, width)
+    v = np.where(i < 0, -math.inf, v).astype(np.float32)
+    last = v[:, -1].copy()
+    if ex is not None:
+        hit = (i[:, :, None] == ex[:, None, :]).any(-1) & (i >= 0)
+        v[hit] = -math.inf
+    if min_score is not None:
+        v[v < min_score] = -math.inf
+    i = np.where(np.isinf(v), np.iinfo(np.int64).max, i)
+    order = np.lexsort((i, -v), axis=1)  # score desc, then index asc
+    v = np.take_along_axis(v, order, 1)
+    i = np.take_along_axis(i, order, 1)
+    i[np.isinf(v)] = -1
+    return v, i, last
