@@ -12,7 +12,9 @@ duplicate of a pair is dropped; ``sequential`` adds temporal neighbours.
 from __future__ import annotations
 
 import copy
+import inspect
 import logging
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -144,6 +146,27 @@ class Retrieval:
     indices: np.ndarray
 
 
+def names_only(queries: Sequence[str], db: Sequence[str] | None = None) -> Retrieval:
+    """A Retrieval without partners (``num`` 0): for sequential pairs, which need only names."""
+    q = list(queries)
+    none = np.zeros((len(q), 0), np.int64)
+    return Retrieval(q, list(q if db is None else db), none.astype(np.float32), none)
+
+
+def resolve_output(path: str | Path, default_name: str, what: str = "pairs file") -> Path:
+    """``path``, or ``path/default_name`` when it is an existing folder or ends with a separator.
+
+    hloc passes export folders; this lets ``--output outputs/`` mean
+    ``outputs/<default_name>`` (the folder is created when it is missing).
+    """
+    raw = str(path)
+    p = Path(path)
+    if p.is_dir() or raw.endswith(("/", os.sep)):
+        p = p / default_name
+        logger.info("%s %s is a folder: writing %s", what.capitalize(), raw, p)
+    return p
+
+
 def _paths(p: str | Path | Sequence[str | Path]) -> list[Path]:
     return [Path(p)] if isinstance(p, str | Path) else [Path(x) for x in p]
 
@@ -190,6 +213,9 @@ def retrieve(
     else:
         db = _select(dpool, db_prefix, db_list, "db", dwhere)
     check_pair_names([*queries, *db], f"{qwhere} / {dwhere}")
+    if int(conf["num"]) == 0:  # sequential pairs only: the names suffice
+        logger.info("num is 0: no retrieval, %d query name(s) for sequential pairs", len(queries))
+        return names_only(queries, db)
 
     # one read when both sides come from the same files: database first, then
     # the queries that are not in it, so the database is a view of the array
@@ -210,16 +236,21 @@ def retrieve(
 
     num = int(conf["num"])
     exclude = torch.tensor([dpos.get(n, -1) for n in queries], dtype=torch.long)
-    overlap = bool((exclude >= 0).any())
-    avail = len(db) - (1 if overlap else 0)
-    if num > avail:
+    # a query in the database cannot pair with itself: at most N_db - 1
+    # partners; a query outside it can get all N_db (those rows are -1-padded)
+    inside = int((exclude >= 0).sum())
+    most = len(db) if inside < len(queries) else len(db) - 1
+    if num > most:
         logger.warning(
-            "--num %d is more than the %d database image(s) available per query; using %d",
+            "--num %d is more than the %d database image(s) available per query; using %d%s",
             num,
-            avail,
-            avail,
+            most,
+            most,
+            f" (at most {len(db) - 1} for the {inside} query(s) in the database)"
+            if 0 < inside < len(queries)
+            else "",
         )
-        num = avail
+        num = most
     logger.info("Retrieving top-%d of %d database image(s) for %d query(s)", num, len(db), len(q_x))
     q_t, d_t = torch.from_numpy(q_x), torch.from_numpy(db_x)
     min_score = None if conf["min_score"] is None else float(conf["min_score"])
@@ -296,11 +327,20 @@ def main(
     output: str | Path,
     *,
     overwrite: bool = False,
-    **selection: Any,
+    **kwargs: Any,
 ) -> Path:
-    """Write the pairs of :func:`retrieve` (``selection``: its keyword arguments) to ``output``."""
+    """Write the pairs of :func:`retrieve` to ``output``; returns the pairs file.
+
+    ``output`` may be a folder (existing, or ending with ``/``): the file is
+    then ``output/<output_name(conf)>``, e.g. ``pairs-megaloc-top20.txt``.
+    ``kwargs``: :func:`retrieve`'s selection arguments, and conf keys (e.g.
+    ``num=5``) merged strictly onto ``conf`` like hloc's ``num_matched``.
+    """
     conf = get_conf(conf)
-    output = Path(output)
+    selection, overrides = _split_kwargs(kwargs)
+    if overrides:
+        conf = get_conf({**conf, **overrides})
+    output = resolve_output(output, output_name(conf))
     if output.exists() and not overwrite:
         raise PairsError(f"pairs file {output} exists; pass --overwrite or another --output")
     ret = retrieve(conf, descriptors, **selection)
@@ -309,6 +349,23 @@ def main(
         raise PairsError(
             f"no pair found (min_score too high, or a single image?); nothing written to {output}"
         )
+    output.parent.mkdir(parents=True, exist_ok=True)
     write_pairs(output, pairs, overwrite=overwrite, check=False)
     logger.info("Wrote %d pairs to %s", len(pairs), output)
     return output
+
+
+def _split_kwargs(kwargs: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(selection arguments of :func:`retrieve`, conf overrides); TypeError on anything else."""
+    params = [
+        n for n, p in inspect.signature(retrieve).parameters.items() if p.kind is p.KEYWORD_ONLY
+    ]
+    selection = {k: v for k, v in kwargs.items() if k in params}
+    overrides = {k: v for k, v in kwargs.items() if k in default_conf and k not in params}
+    unknown = sorted(set(kwargs) - set(selection) - set(overrides))
+    if unknown:
+        raise TypeError(
+            f"pairs.main() got unexpected keyword argument(s) {', '.join(unknown)}; accepted: "
+            f"overwrite, {', '.join(params)} and the conf keys {', '.join(default_conf)}"
+        )
+    return selection, overrides

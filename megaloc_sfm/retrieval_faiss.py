@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 
 import numpy as np
 import torch
@@ -37,25 +38,76 @@ def import_faiss():
     return faiss
 
 
+# faiss warns below this many training points per IVF list
+TRAIN_POINTS_PER_LIST = 39
+
+
+def _ivf_lists(faiss, index) -> int | None:
+    """The number of IVF lists of ``index``, or None when it has no IVF stage."""
+    try:
+        return int(faiss.extract_index_ivf(index).nlist)
+    except (RuntimeError, AttributeError, TypeError):
+        return None
+
+
 def build_index(db: np.ndarray, factory: str = "Flat", nprobe: int = 32, seed: int = 0):
-    """A FAISS inner-product index over ``db`` (float32 ``[Nd, D]``), trained if needed."""
+    """A FAISS inner-product index over ``db`` (float32 ``[Nd, D]``), trained if needed.
+
+    Raises UserError naming ``--faiss-factory`` for a string faiss refuses, or
+    an IVF<k> index with fewer than k database descriptors to train on.
+    """
     faiss = import_faiss()
     try:
         index = faiss.index_factory(db.shape[1], factory, faiss.METRIC_INNER_PRODUCT)
     except RuntimeError as err:
-        raise UserError(f"invalid --faiss-factory {factory!r}: {str(err).splitlines()[0]}") from err
-    if not index.is_trained:
-        nlist = faiss.extract_index_ivf(index).nlist if "IVF" in factory else 1
-        ntrain = min(len(db), max(256 * 64, 64 * nlist))
-        sample = db
-        if ntrain < len(db):
-            sample = db[np.sort(np.random.default_rng(seed).choice(len(db), ntrain, replace=False))]
-        logger.info("Training FAISS %s on %d vectors", factory, len(sample))
-        index.train(np.ascontiguousarray(sample))
-    index.add(np.ascontiguousarray(db))
-    if "IVF" in factory:
+        raise UserError(
+            f"invalid --faiss-factory {factory!r}: {_first_line(err)} (e.g. Flat, IVF1024,Flat "
+            "or IVF1024,PQ64; see faiss.index_factory)"
+        ) from err
+    nlist = _ivf_lists(faiss, index)
+    if nlist is not None and len(db) < nlist:
+        fit = len(db) // TRAIN_POINTS_PER_LIST
+        hint = f"fewer lists (e.g. IVF{fit},Flat) or " if fit >= 2 else ""
+        raise UserError(
+            f"--faiss-factory {factory!r}: IVF{nlist} needs at least {nlist} database "
+            f"descriptors (about {TRAIN_POINTS_PER_LIST * nlist} to train well), the database "
+            f"has {len(db)}; use {hint}the exact Flat or --index torch"
+        )
+    if nlist is not None and len(db) < TRAIN_POINTS_PER_LIST * nlist:
+        logger.warning(
+            "--faiss-factory %s: %d database descriptors train IVF%d poorly (about %d wanted)",
+            factory,
+            len(db),
+            nlist,
+            TRAIN_POINTS_PER_LIST * nlist,
+        )
+    try:
+        if not index.is_trained:
+            ntrain = min(len(db), max(256 * 64, 64 * (nlist or 1)))
+            sample = db
+            if ntrain < len(db):
+                rng = np.random.default_rng(seed)
+                sample = db[np.sort(rng.choice(len(db), ntrain, replace=False))]
+            logger.info("Training FAISS %s on %d vectors", factory, len(sample))
+            index.train(np.ascontiguousarray(sample))
+        index.add(np.ascontiguousarray(db))
+    except RuntimeError as err:
+        raise UserError(
+            f"--faiss-factory {factory!r} cannot be built on {len(db)} database descriptor(s): "
+            f"{_first_line(err)}; choose a smaller index (fewer IVF lists, fewer PQ bits) or "
+            "Flat / --index torch"
+        ) from err
+    if nlist is not None:
         faiss.ParameterSpace().set_index_parameter(index, "nprobe", int(nprobe))
     return index
+
+
+def _first_line(err: BaseException) -> str:
+    """The informative part of a faiss error (its C++ text starts with 'Error in <function>')."""
+    text = " ".join(ln.strip() for ln in str(err).splitlines() if ln.strip())
+    text = re.sub(r"^Error in .*? at \S+:\d+: ", "", text)
+    text = re.sub(r"^Error: '.*?' failed: ", "", text)
+    return text or type(err).__name__
 
 
 def faiss_topk(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 from pathlib import Path
 
@@ -133,6 +134,11 @@ def test_db_model_uses_registered_images(tmp_path):
     assert ret.db_names == sorted(n for n in names if n != dropped.name)
     assert ret.indices.shape == (1, 4)  # clamped to the 4 registered images
 
+    # clamped per query: one in the database gets at most N_db - 1, others N_db
+    ret = stage.retrieve({"num": 10}, h5, db_model=model)
+    got = {q: int((row >= 0).sum()) for q, row in zip(ret.query_names, ret.indices, strict=True)}
+    assert got == {n: 3 if n in ret.db_names else 4 for n in [*names, "new/q.jpg"]}
+
     (tmp_path / "empty").mkdir()
     with pytest.raises(stage.PairsError, match="db-model"):
         stage.retrieve({"num": 2}, h5, db_model=tmp_path / "empty")
@@ -250,7 +256,14 @@ def test_identical_photos_retrieve_each_other_first(tmp_path, data_dir, fill_rul
     out = tmp_path / "pairs.txt"
     argv = ["--images", str(images), "--num", "2", "--output", str(out), "--no-unique"]
     argv += ["--conf", "megaloc-168", "--weights", str(fill_rule_weights)]
-    assert cli(argv) == 0
+    # the image list is a pipe, like `--image-list <(ls images)`: it can be read once only
+    read_end, write_end = os.pipe()
+    os.write(write_end, "\n".join(sorted(p.name for p in images.iterdir())).encode() + b"\n")
+    os.close(write_end)
+    try:
+        assert cli([*argv, "--image-list", f"/dev/fd/{read_end}"]) == 0
+    finally:
+        os.close(read_end)
     assert (tmp_path / "global-feats-megaloc-168.h5").is_file()  # next to the pairs output
     first = {}
     for a, b in read_pairs(out):
@@ -262,7 +275,87 @@ def test_identical_photos_retrieve_each_other_first(tmp_path, data_dir, fill_rul
     (images / "broken.jpg").write_text("not a jpeg")
     out2 = tmp_path / "pairs2.txt"
     viz = tmp_path / "viz"
-    assert cli([*argv[:5], str(out2), *argv[6:], "--visualize", str(viz)]) == 1
+    # --descriptors FOLDER/ with --images: the preset's default file in it (reused here)
+    again = [*argv[:5], str(out2), *argv[6:], "--descriptors", f"{tmp_path}/"]
+    assert cli([*again, "--visualize", str(viz)]) == 1
     assert read_pairs(out2) == read_pairs(out)
     assert len(list((viz / "rows").glob("*.png"))) == 5  # one row per query (5 readable)
     assert (viz / "pair_matrix.png").is_file()
+
+
+def test_faiss_ivf_larger_than_database_is_a_one_line_error(scene, capsys):
+    pytest.importorskip("faiss")
+    tmp, _, _, h5 = scene
+    argv = ["--descriptors", str(h5), "--num", "3", "--output", str(tmp / "fa.txt")]
+    assert cli([*argv, "--index", "faiss", "--faiss-factory", "IVF1024,Flat"]) == 1
+    err = capsys.readouterr().err
+    assert "IVF1024 needs at least 1024 database descriptors" in err and "Traceback" not in err
+    assert cli([*argv, "--index", "faiss", "--faiss-factory", "IVF4,Nonsense"]) == 1
+    assert "invalid --faiss-factory 'IVF4,Nonsense'" in capsys.readouterr().err
+    assert not (tmp / "fa.txt").exists()
+
+
+def test_output_folder_gets_the_default_name(scene):
+    tmp, _, _, h5 = scene
+    folder = tmp / "exports"
+    folder.mkdir()
+    got = stage.main({"num": 3}, h5, folder)  # existing folder
+    assert got == folder / "pairs-megaloc-top3.txt" and read_pairs(got)
+    with pytest.raises(stage.PairsError, match=r"pairs-megaloc-top3\.txt exists"):
+        stage.main({"num": 3}, h5, folder)
+    new = str(tmp / "new") + "/"  # a missing folder named with a trailing slash
+    assert cli(["--descriptors", str(h5), "--num", "2", "--output", new]) == 0
+    assert read_pairs(tmp / "new" / "pairs-megaloc-top2.txt") == read_pairs(
+        stage.main({"num": 2}, h5, tmp / "flat.txt")
+    )
+    # --descriptors FOLDER: the default descriptor file in it
+    shutil.copy(h5, folder / "global-feats-megaloc.h5")
+    assert cli(["--descriptors", str(folder), "--num", "2"]) == 0
+    assert read_pairs(folder / "pairs-megaloc-top2.txt") == read_pairs(tmp / "flat.txt")
+
+
+def test_main_accepts_conf_keys_as_keywords(scene):
+    tmp, names, x, h5 = scene
+    out = stage.main(None, h5, tmp / "kw.txt", num=3, unique=False, query_prefix="seq1/")
+    assert read_pairs(out) == expected(x[:6], x, names[:6], names, 3)
+    with pytest.raises(TypeError, match=r"nmu.*accepted: .*num"):
+        stage.main(None, h5, tmp / "typo.txt", nmu=3)
+    with pytest.raises(stage.ConfigError, match="index"):
+        stage.main(None, h5, tmp / "bad.txt", index="annoy")
+    assert not (tmp / "typo.txt").exists() and not (tmp / "bad.txt").exists()
+
+
+def test_sequential_only_needs_no_model_or_descriptors(tmp_path, data_dir):
+    images = tmp_path / "images"
+    (images / "day2").mkdir(parents=True)
+    photos = sorted((data_dir / "sacre_coeur").glob("*.jpg"))[:5]
+    for p in photos[:3]:
+        shutil.copy(p, images / p.name)
+    for p in photos[3:]:
+        shutil.copy(p, images / "day2" / p.name)
+    out = tmp_path / "seq.txt"
+    argv = ["--images", str(images), "--num", "0", "--sequential", "1", "--output", str(out)]
+    assert cli([*argv, "--weights", str(tmp_path / "no_weights.safetensors")]) == 0
+    top = [p.name for p in photos[:3]]
+    assert read_pairs(out) == [
+        (top[0], top[1]),
+        (top[1], top[2]),
+        tuple(f"day2/{p.name}" for p in photos[3:]),
+    ]
+    assert not list(tmp_path.glob("*.h5"))  # nothing extracted
+
+
+def test_resize_max_zero_is_refused(tmp_path, data_dir, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    shutil.copy(sorted((data_dir / "sacre_coeur").glob("*.jpg"))[0], images / "a.jpg")
+    argv = ["--images", str(images), "--num", "2", "--resize-max", "0"]
+    assert cli([*argv, "--weights", str(tmp_path / "no.safetensors")]) == 1
+    assert "--resize-max 0" in capsys.readouterr().err
+
+
+def test_every_option_has_a_help_text():
+    from megaloc_sfm.cli.pairs import build_parser
+
+    missing = [a.option_strings for a in build_parser()._actions if not a.help]
+    assert missing == []

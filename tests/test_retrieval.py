@@ -161,3 +161,17 @@ def test_grouped_selection_equals_plain_selection():
             want, got = _select(scores, k), _select_grouped(scores, k)
             assert torch.equal(got[1], want[1])
             assert torch.equal(got[0], want[0])
+
+
+def test_faiss_ivf_too_large_or_untrainable_is_a_user_error():
+    pytest.importorskip("faiss")
+    from megaloc_sfm.errors import UserError
+    from megaloc_sfm.retrieval_faiss import faiss_topk
+
+    g = torch.Generator().manual_seed(0)
+    d = torch.nn.functional.normalize(torch.randn(29, 64, generator=g))
+    with pytest.raises(UserError, match=r"IVF1024 needs at least 1024 database descriptors"):
+        faiss_topk(d, d, 3, factory="IVF1024,Flat")
+    # PQ8 (8 bits) needs 256 training points: faiss's RuntimeError becomes a UserError
+    with pytest.raises(UserError, match=r"--faiss-factory 'IVF2,PQ8' cannot be built on 29"):
+        faiss_topk(d, d, 3, factory="IVF2,PQ8")

@@ -31,11 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--image-list", type=Path, help="restrict --images to the names in this file")
     src.add_argument(
         "--descriptors",
-        type=Path,
         help="query descriptors (hloc HDF5). With --images: completed there; default "
-        "global-feats-<preset>.h5 next to --output",
+        "global-feats-<preset>.h5 next to --output. A folder means that default name in it",
     )
-    src.add_argument("--output", type=Path, help="pairs file (default pairs-megaloc-top<K>.txt)")
+    src.add_argument(
+        "--output",
+        help="pairs file, or a folder (existing or ending with /) to hold "
+        "pairs-megaloc-top<K>.txt (default: that name next to --descriptors, else here)",
+    )
     src.add_argument("--overwrite", action="store_true", help="replace an existing pairs file")
     src.add_argument("--conf", default="megaloc", help="extraction preset (default megaloc)")
     src.add_argument("--resize-max", type=int, help="extraction: long side N (preset megaloc-maxN)")
@@ -62,14 +65,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="also pair each query with its W successors (sorted names, per sub-folder)",
     )
     eng = p.add_argument_group("search")
-    eng.add_argument("--index", choices=("torch", "faiss"), default="torch")
+    eng.add_argument(
+        "--index",
+        choices=("torch", "faiss"),
+        default="torch",
+        help="torch: exact chunked search, CPU or GPU (default); faiss: a FAISS index "
+        "(pip install faiss-cpu), see --faiss-factory",
+    )
     eng.add_argument(
         "--faiss-factory",
         default="Flat",
-        help="faiss index_factory string: Flat (exact), IVF1024,Flat or IVF1024,PQ64 (approximate)",
+        help="faiss index_factory string: Flat (exact, default), or approximate IVF<k>,Flat / "
+        "IVF<k>,PQ64, which need at least k database descriptors (about 39*k to train well)",
     )
     eng.add_argument("--nprobe", type=int, default=32, help="IVF lists searched (approximate)")
-    eng.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    eng.add_argument(
+        "--precision",
+        choices=("fp32", "bf16"),
+        default="fp32",
+        help="torch index scores: fp32 (default) or bf16 (faster on GPUs; rows whose ranking "
+        "bf16 cannot settle are recomputed in fp32)",
+    )
     eng.add_argument("--memory-budget", type=float, default=512, help="MB per score block")
     eng.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="pairs conf overrides")
@@ -101,25 +117,31 @@ def _pairs_conf(args: argparse.Namespace) -> dict:
     return stage.get_conf(conf)
 
 
-def _extract(args: argparse.Namespace, descriptors: Path) -> tuple[list[str], int]:
-    """Complete ``descriptors`` with the images of ``--images``; (usable names, failures)."""
+def _preset(args: argparse.Namespace) -> str:
+    """The extraction preset: ``megaloc-max<N>`` for --resize-max N, else --conf."""
+    return f"megaloc-max{args.resize_max}" if args.resize_max is not None else args.conf
+
+
+def _extract(
+    args: argparse.Namespace, descriptors: Path, names: list[str]
+) -> tuple[list[str], int]:
+    """Complete ``descriptors`` with ``names`` of ``--images``; (usable names, failures).
+
+    ``names`` were listed once already: an --image-list that is a pipe cannot be read twice.
+    """
     from ..extract import get_conf
     from ..extract import run as extract_run
-    from ..io.images import list_images
 
-    names = list_images(args.images, args.image_list)
-    conf = get_conf(f"megaloc-max{args.resize_max}" if args.resize_max else args.conf)
+    conf = get_conf(_preset(args))
     if args.device != "auto":
         conf["device"] = args.device
-    report = extract_run(
-        conf, args.images, descriptors, image_list=args.image_list, weights=args.weights
-    )
+    report = extract_run(conf, args.images, descriptors, image_list=names, weights=args.weights)
     if report.failed:
         logger.error("%d image(s) could not be read and get no pairs", len(report.failed))
     return [n for n in names if n not in report.failed], len(report.failed)
 
 
-def _visualize(args: argparse.Namespace, pairs_path: Path, descriptors: Path) -> None:
+def _visualize(args: argparse.Namespace, pairs_path: Path, descriptors: Path | None) -> None:
     """Hook to megaloc_sfm.viz: retrieval rows for a sample of queries and the pair matrix."""
     if args.images is None:
         raise UserError("--visualize needs --images (the pictures to draw)")
@@ -129,33 +151,56 @@ def _visualize(args: argparse.Namespace, pairs_path: Path, descriptors: Path) ->
     logger.info("Drew %d picture(s) in %s", len(written), args.visualize)
 
 
+def _descriptor_path(args: argparse.Namespace) -> Path | None:
+    """--descriptors; a folder (existing or ending with /) holds the preset's default file."""
+    if args.descriptors is None:
+        return None
+    if args.images is None and not Path(args.descriptors).is_dir():
+        return Path(args.descriptors)
+    from ..extract import get_conf
+
+    default = f"{get_conf(_preset(args))['output']}.h5"
+    return stage.resolve_output(args.descriptors, default, "descriptor file")
+
+
 def body(args: argparse.Namespace) -> int:
     if args.images is None and args.descriptors is None:
         raise UserError("give --images DIR (extracts what is missing) or --descriptors FILE.h5")
     if args.image_list is not None and args.images is None:
         raise UserError("--image-list needs --images")
     conf = _pairs_conf(args)
-    output = args.output
-    if output is None:
-        base = args.descriptors.parent if args.descriptors is not None else Path.cwd()
+    descriptors = _descriptor_path(args)
+    if args.output is None:
+        base = descriptors.parent if descriptors is not None else Path.cwd()
         output = base / stage.output_name(conf)
+    else:
+        output = stage.resolve_output(args.output, stage.output_name(conf))
     if output.exists() and not args.overwrite:
         raise UserError(f"pairs file {output} exists; pass --overwrite or another --output")
-    descriptors = args.descriptors
+    retrieval = int(conf["num"]) > 0  # else sequential pairs only: names, no descriptors
     pool, failed = None, 0
     if args.images is not None:
+        from ..io.images import list_images
+
         if descriptors is None:
             from ..extract import get_conf
 
-            preset = f"megaloc-max{args.resize_max}" if args.resize_max else args.conf
-            descriptors = output.parent / f"{get_conf(preset)['output']}.h5"
-        descriptors.parent.mkdir(parents=True, exist_ok=True)
-        pool, failed = _extract(args, descriptors)
-    ret = stage.retrieve(
-        conf, descriptors, query_pool=pool, query_prefix=args.query_prefix,
-        query_list=args.query_list, db_prefix=args.db_prefix, db_list=args.db_list,
-        db_model=args.db_model, db_descriptors=args.db_descriptors,
-    )  # fmt: skip
+            descriptors = output.parent / f"{get_conf(_preset(args))['output']}.h5"
+        names = list_images(args.images, args.image_list)
+        if retrieval:
+            descriptors.parent.mkdir(parents=True, exist_ok=True)
+            pool, failed = _extract(args, descriptors, names)
+        else:
+            queries = stage._select(
+                names, args.query_prefix, args.query_list, "query", str(args.images)
+            )
+            ret = stage.names_only(queries)
+    if retrieval or args.images is None:
+        ret = stage.retrieve(
+            conf, descriptors, query_pool=pool, query_prefix=args.query_prefix,
+            query_list=args.query_list, db_prefix=args.db_prefix, db_list=args.db_list,
+            db_model=args.db_model, db_descriptors=args.db_descriptors,
+        )  # fmt: skip
     pairs = stage.build_pairs(ret, conf)
     if not pairs:
         raise UserError(
@@ -166,7 +211,7 @@ def body(args: argparse.Namespace) -> int:
     write_pairs(output, pairs, overwrite=args.overwrite, check=False)
     logger.info("Wrote %d pairs for %d query(s) to %s", len(pairs), len(ret.query_names), output)
     if args.visualize is not None:
-        _visualize(args, output, descriptors)
+        _visualize(args, output, descriptors if descriptors and descriptors.exists() else None)
     return 1 if failed else 0
 
 
