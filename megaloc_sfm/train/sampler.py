@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .datasets.base import DatasetError, ImageRef
+from .datasets.base import DatasetError, ImageRef, TrainSource
 
 
 @dataclass
@@ -175,3 +175,27 @@ def hard_place_batch(
 
 
 __all__ = ["CovisGraph", "hard_place_batch", "sample_cliques"]
+
+
+class GraphSource(TrainSource):
+    """Quadruplets drawn as cliques of overlap graphs (one graph per scene or model).
+
+    Subclasses set ``name`` and ``too_sparse``: the end of the message raised
+    when no graph holds a clique of ``per_place`` images.
+    """
+
+    too_sparse = "images that pairwise overlap"
+
+    def __init__(self, graphs: list[CovisGraph]) -> None:
+        self.graphs = graphs
+
+    @property
+    def num_places(self) -> int:
+        return len(self.graphs)
+
+    def check(self, places: int, per_place: int) -> None:
+        if not any(g.can_hold(per_place) for g in self.graphs):
+            raise DatasetError(f"no {self.name} graph has {per_place} {self.too_sparse}")
+
+    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
+        return sample_cliques(rng, self.graphs, places, per_place)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ..sampler import CovisGraph, sample_cliques
+from ..sampler import CovisGraph, GraphSource
 from .base import DatasetError, ImageRef, TrainSource, require_dir
 
 default_conf: dict[str, Any] = {
@@ -86,27 +86,11 @@ def graph_of_model(model_dir: Path, image_root: Path, min_overlap: float) -> Cov
     return CovisGraph.from_adjacency(refs, ov >= min_overlap, key=str(model_dir))
 
 
-class ColmapSource(TrainSource):
+class ColmapSource(GraphSource):
     """Quadruplets of mutually overlapping images from reconstructions."""
 
     name = "colmap"
-
-    def __init__(self, graphs: list[CovisGraph]) -> None:
-        self.graphs = graphs
-
-    @property
-    def num_places(self) -> int:
-        return len(self.graphs)
-
-    def check(self, places: int, per_place: int) -> None:
-        if not any(g.can_hold(per_place) for g in self.graphs):
-            raise DatasetError(
-                f"no reconstruction has {per_place} images that pairwise share "
-                "colmap.min_overlap of their 3D points"
-            )
-
-    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
-        return sample_cliques(rng, self.graphs, places, per_place)
+    too_sparse = "images that pairwise share colmap.min_overlap of their 3D points"
 
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:

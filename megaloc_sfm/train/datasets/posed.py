@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ..sampler import CovisGraph, sample_cliques
+from ..sampler import CovisGraph, GraphSource
 from .base import DatasetError, ImageRef, TrainSource, require_dir
 
 default_conf: dict[str, Any] = {"root": None, "max_distance": 10.0, "max_angle": 30.0}
@@ -109,24 +109,11 @@ def pose_graph(
     return CovisGraph([ImageRef(p) for p in paths], nbrs, key)
 
 
-class PosedSource(TrainSource):
+class PosedSource(GraphSource):
     """Non-overlapping quadruplets of nearby, similarly oriented cameras."""
 
     name = "posed"
-
-    def __init__(self, graphs: list[CovisGraph]) -> None:
-        self.graphs = graphs
-
-    @property
-    def num_places(self) -> int:
-        return len(self.graphs)
-
-    def check(self, places: int, per_place: int) -> None:
-        if not any(g.can_hold(per_place) for g in self.graphs):
-            raise DatasetError(f"no scene has {per_place} images within the overlap limits")
-
-    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
-        return sample_cliques(rng, self.graphs, places, per_place)
+    too_sparse = "images within the overlap limits"
 
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:
