@@ -1,10 +1,12 @@
 """Demo: megaloc-sfm on the 10 Sacre Coeur photos shipped in data/sacre_coeur.
 
     python pipelines/sacre_coeur.py [--outputs outputs/sacre_coeur] [--weights PATH] [--localize]
+                                    [--overwrite]
 
 Runs the whole pipeline (MegaLoc descriptors, pairs, SIFT, matching, incremental
 mapping) and prints where the model and summary are. With ``--localize`` it
-then builds a reference from 8 photos and localizes the other 2 in it.
+then builds a reference from 8 photos and localizes the other 2 in it (a rerun
+resumes the models and refuses to replace poses.txt unless ``--overwrite``).
 Without reachable MegaLoc weights it stops with exit status 2 and says how to
 provide them (``--weights``, ``$MEGALOC_WEIGHTS`` or the Hugging Face cache).
 
@@ -33,6 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num", type=int, default=5, help="MegaLoc pairs per image")
     p.add_argument("--max-image-size", type=int, default=800)
     p.add_argument("--localize", action="store_true", help="also the 8 + 2 localization demo")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an earlier run's poses.txt (--localize)"
+    )
     args = p.parse_args(argv)
     print((IMAGES / "SOURCE.txt").read_text().strip().splitlines()[0])
     common = ["--max-image-size", str(args.max_image_size)]
@@ -83,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     ]
     if args.weights:
         loc += ["--weights", args.weights]
+    if args.overwrite:
+        loc.append("--overwrite")
     return localize_cli.main(loc)
 
 

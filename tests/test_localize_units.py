@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -150,3 +151,37 @@ def test_match_sift_mutual_and_ratio() -> None:
     ok = {(i, int(inv[i])) for i in range(50) if inv[i] >= 5}
     assert {tuple(x) for x in m.tolist()} == ok
     assert match_sift(a[:0], b).shape == (0, 2)
+
+
+def test_existing_outputs_are_refused_before_any_work(tmp_path: Path, capsys) -> None:
+    """poses.txt, poses_log.json (and poses_eval.json with --evaluate) are never replaced
+    silently; the check comes before the reference is even read."""
+    from megaloc_sfm.cli import localize as localize_cli
+
+    out = tmp_path / "poses.txt"
+    loc = ["--reference", str(tmp_path / "no_model"), "--reference-images", str(tmp_path)]
+    loc += ["--queries", str(tmp_path), "--output", str(out)]
+    for existing in (out, tmp_path / "poses_log.json"):
+        existing.write_text("the user's own file")
+        assert localize_cli.main(loc) == 1
+        err = capsys.readouterr().err
+        assert f"{existing} exists; pass --overwrite" in err
+        assert existing.read_text() == "the user's own file"
+        existing.unlink()
+    # with --overwrite the check is passed (here the missing model is the next error)
+    out.write_text("old")
+    assert localize_cli.main([*loc, "--overwrite"]) == 1
+    assert "no COLMAP model" in capsys.readouterr().err
+
+    # --evaluate alone (no localization) on an existing pose file still works ...
+    gt = {"q.jpg": pose(np.eye(3), [0.0, 0.0, 0.0])}
+    pe.write_poses(out, {"q.jpg": pose(rot_z(1.0), [0.1, 0.0, 0.0])})
+    pe.write_poses(tmp_path / "gt.txt", gt)
+    ev = ["--output", str(out), "--evaluate", str(tmp_path / "gt.txt")]
+    assert localize_cli.main(ev) == 0
+    res = json.loads((tmp_path / "poses_eval.json").read_text())
+    assert res["localized"] == 1 and res["median_translation_error"] == pytest.approx(0.1)
+    # ... but does not replace an earlier evaluation unless asked
+    assert localize_cli.main(ev) == 1
+    assert "poses_eval.json exists; pass --overwrite" in capsys.readouterr().err
+    assert localize_cli.main([*ev, "--overwrite"]) == 0

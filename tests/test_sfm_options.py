@@ -110,7 +110,35 @@ def test_cli_unknown_key_exit_1(tmp_path: Path, capsys: pytest.CaptureFixture[st
         )
         == 1
     )
-    assert "config.mapper" in capsys.readouterr().err
+    assert f"unknown option 'mapper' in {cfg};" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("cli", ["sfm", "localize"])
+def test_cli_unknown_key_names_its_source(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], cli: str
+) -> None:
+    """The user's own key path and where it came from, not internal prefixes."""
+    from megaloc_sfm.cli import localize as localize_cli
+
+    main = sfm_cli.main if cli == "sfm" else localize_cli.main
+    if cli == "sfm":
+        base = ["--images", str(tmp_path), "--outputs", str(tmp_path / "o")]
+    else:
+        base = ["--reference", str(tmp_path), "--reference-images", str(tmp_path)]
+        base += ["--queries", str(tmp_path), "--output", str(tmp_path / "poses.txt")]
+    assert main([*base, "--set", "features.foo=1"]) == 1
+    err = capsys.readouterr().err
+    assert "unknown option 'features.foo' (from --set); known options here:" in err
+    assert "set." not in err
+    cfg = tmp_path / "my.yaml"
+    cfg.write_text("foo: 1\n")
+    assert main([*base, "--config", str(cfg)]) == 1
+    err = capsys.readouterr().err
+    assert f"unknown option 'foo' in {cfg}; known options here:" in err
+    cfg.write_text("features:\n  nested_foo: 1\n")
+    assert main([*base, "--config", str(cfg)]) == 1
+    assert f"unknown option 'features.nested_foo' in {cfg};" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "poses.txt").exists()
 
 
 def test_baseline_pair_lists() -> None:
@@ -128,3 +156,19 @@ def test_baseline_pair_lists() -> None:
         ("a", "b"),
         ("c", "a"),
     ]
+
+
+def test_config_and_set_fill_the_same_pycolmap_slot(tmp_path: Path) -> None:
+    """pycolmap options from --config and from --set under one key are combined."""
+    cfg = tmp_path / "seeded.yaml"
+    cfg.write_text("matching:\n  verification:\n    ransac:\n      random_seed: 0\n")
+    sets = ["matching.verification.min_num_inliers=30", "matching.verification.ransac.max_error=3"]
+    args = sfm_cli.build_parser().parse_args(
+        ["--images", "i", "--outputs", "o", "--config", str(cfg), "--set", *sets]
+    )
+    conf = sfm_cli.conf_from_args(args)
+    assert conf["matching"]["verification"] == {
+        "ransac": {"random_seed": 0, "max_error": 3},
+        "min_num_inliers": 30,
+    }
+    sfm.check_conf(conf)

@@ -29,12 +29,17 @@ def small_images(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Pa
 
 
 def _run(images: Path, out: Path, *extra: str) -> int:
+    """megaloc-sfm on ``images``, with seeded verification RANSAC (reproducible models)."""
+    seeded = out.parent / "seeded.yaml"
+    seeded.write_text("matching:\n  verification:\n    ransac:\n      random_seed: 0\n")
     return sfm_cli.main(
         [
             "--images",
             str(images),
             "--outputs",
             str(out),
+            "--config",
+            str(seeded),
             "--retrieval",
             "exhaustive",
             "--max-image-size",
@@ -65,6 +70,14 @@ def test_fingerprint_follows_conf_and_files(tmp_path: Path) -> None:
     assert StageState(tmp_path).is_done("s", "k1", [f])
     assert not StageState(tmp_path).is_done("s", "k2", [f])
     assert not StageState(tmp_path).is_done("s", "k1", [tmp_path / "gone"])
+    # started (before writing): the files are the stage's, but it is not done
+    st.start("s", [f])
+    again = StageState(tmp_path)
+    assert not again.is_done("s", "k1", [f]) and again.owns("s", f)
+    assert not again.owns("s", tmp_path / "other.txt") and not again.owns("t", f)
+    assert again.data["s"]["info"] == {"n": 1}  # the last finished run's info is kept
+    again.mark("s", "k1", owns=[f], info={"n": 2})
+    assert StageState(tmp_path).is_done("s", "k1", [f])
 
 
 def test_resume_and_reruns(small_images: Path, tmp_path: Path) -> None:
@@ -175,3 +188,95 @@ def test_missing_weights_exit_2(small_images: Path, tmp_path: Path, capsys) -> N
     assert rc == 2
     err = capsys.readouterr().err
     assert "nowhere.safetensors" in err and "MEGALOC_WEIGHTS" in err
+
+
+def test_interrupted_sift_is_redone_without_overwrite(
+    small_images: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C while pycolmap writes the database: the rerun redoes SIFT, no --overwrite."""
+    import pycolmap
+
+    from megaloc_sfm.colmap import features
+
+    real = features.extract_database
+
+    def interrupted(conf, image_dir, database, names):
+        real(conf, image_dir, database, names[:2])  # part of the database is written
+        raise KeyboardInterrupt
+
+    out = tmp_path / "out"
+    monkeypatch.setattr(features, "extract_database", interrupted)
+    assert _run(small_images, out) == 130
+    assert (out / "database.db").is_file()
+    assert StageState(out).data["features"]["started"] is True
+    monkeypatch.undo()
+    assert _run(small_images, out) == 0
+    s = _summary(out)
+    assert s["skipped"] == ["pairs"] and s["registered"] == 4
+    with pycolmap.Database.open(out / "database.db") as db:
+        assert db.num_images() == 4
+
+
+@pytest.mark.parametrize("swallowed", [False, True])
+def test_interrupted_matching_is_redone(
+    small_images: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, swallowed: bool
+) -> None:
+    """Matching stopped after 2 of 6 pairs (by KeyboardInterrupt, or pycolmap returning
+    early): the stage is not recorded as done and the rerun matches every pair afresh."""
+    import pycolmap
+
+    real = pycolmap.match_image_pairs
+
+    def partial(database, **kw):
+        part = tmp_path / "two-pairs.txt"
+        lines = kw["pairing_options"].match_list_path.read_text().splitlines()
+        part.write_text("\n".join(lines[:2]) + "\n")
+        kw["pairing_options"].match_list_path = part
+        real(database, **kw)
+        if not swallowed:
+            raise KeyboardInterrupt
+
+    out = tmp_path / "out"
+    monkeypatch.setattr(pycolmap, "match_image_pairs", partial)
+    assert _run(small_images, out) == (1 if swallowed else 130)
+    with pycolmap.Database.open(out / "database.db") as db:
+        assert db.num_matched_image_pairs() == 2
+    assert "key" not in StageState(out).data["matching"]
+    monkeypatch.undo()
+    assert _run(small_images, out) == 0
+    s = _summary(out)
+    assert s["skipped"] == ["pairs", "features"]
+    assert s["pairs"]["matched"] == s["pairs"]["verified"] == 6 and s["registered"] == 4
+
+
+def test_matching_incomplete_message(
+    small_images: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    import pycolmap
+
+    monkeypatch.setattr(pycolmap, "match_image_pairs", lambda database, **kw: None)
+    assert _run(small_images, tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    assert "6 of 6 pairs of pairs-exhaustive.txt" in err and "rerun" in err
+
+
+@pytest.mark.parametrize(
+    "foreign", ["pairs-megaloc.txt", "config.yaml", "global-feats-megaloc.h5", "sfm/images.bin"]
+)
+def test_foreign_files_of_later_stages_are_refused_first(
+    small_images: Path, tmp_path: Path, capsys, foreign: str
+) -> None:
+    """Nothing is written (no descriptors, no config, no weights loaded) when any stage's
+    file is the user's."""
+    out = tmp_path / "out"
+    (out / foreign).parent.mkdir(parents=True)
+    (out / foreign).write_text("the user's own file")
+    argv = ["--images", str(small_images), "--outputs", str(out)]
+    rc = sfm_cli.main([*argv, "--weights", str(tmp_path / "nowhere.safetensors")])
+    assert rc == 1  # not 2: refused before the weights are looked for
+    err = capsys.readouterr().err
+    assert f"{out / foreign.split('/')[0]} exists" in err and "--overwrite" in err
+    assert (out / foreign).read_text() == "the user's own file"
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) == sorted(
+        {foreign, foreign.split("/")[0]}
+    )

@@ -164,10 +164,18 @@ def test_localize_two_held_out_photos(
     assert rc == 0
     log = json.loads(localize.log_path(poses_path).read_text())
     assert log["summary"]["localized"] == 2 and log["summary"]["failed"] == []
+    ref_model = reconstruction.read_model(reference / "sfm")
     for n in QUERIES:
         entry = log["queries"][n]
         assert entry["success"] and entry["inliers"] >= 50 and len(entry["retrieved"]) == 4
         assert entry["intrinsics"] in ("exif", "default") or entry["intrinsics"].startswith("ref")
+        # the focal length is refined with the pose, the distortion is kept as guessed
+        cam = entry["camera"]
+        if entry["intrinsics"].startswith("reference camera"):
+            given = list(ref_model.cameras[int(entry["intrinsics"].split()[-1])].params)
+        else:  # default / EXIF: SIMPLE_RADIAL, centred principal point, no distortion
+            given = [cam["params"][0], cam["width"] / 2, cam["height"] / 2, 0.0]
+        assert cam["model"] == "SIMPLE_RADIAL" and cam["params"][1:] == given[1:]
     assert (reference / "global-feats-megaloc.h5").is_file() or (
         reference / "sfm" / "global-feats-megaloc.h5"
     ).is_file()  # cached next to the reference
@@ -266,6 +274,11 @@ def test_unlocalizable_query_is_listed_not_guessed(
     out = tmp_path / "poses.txt"
     assert localize_cli.main([*args, "--output", str(out)]) == 0
     assert out.read_text() == ""
+    # a second run refuses to replace poses.txt / poses_log.json unless asked
+    log_before = localize.log_path(out).read_text()
+    assert localize_cli.main([*args, "--output", str(out)]) == 1
+    assert localize.log_path(out).read_text() == log_before
+    assert localize_cli.main([*args, "--output", str(out), "--overwrite"]) == 0
     log = json.loads(localize.log_path(out).read_text())
     assert log["summary"]["failed"] == ["noise.png"]
     assert log["queries"]["noise.png"]["success"] is False

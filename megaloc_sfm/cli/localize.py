@@ -57,16 +57,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="ground-truth poses (same format): print the share within each threshold",
     )
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --output, its _log.json and _eval.json",
+    )
     add_common_args(p, weights=True)
     return p
 
 
 def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
     from ..colmap.localize import default_conf
-    from ..config import load_yaml, merge_conf, parse_dotlist
+    from .sfm import user_conf
 
-    conf = merge_conf(default_conf, load_yaml(args.config) if args.config else {}, "config")
-    conf = merge_conf(conf, parse_dotlist(args.set), "set")
+    conf = user_conf(default_conf, args.config, args.set)
     for key, value in {
         "num": args.num,
         "ransac_threshold": args.ransac_threshold,
@@ -90,6 +94,9 @@ def _body(args: argparse.Namespace) -> int:
     if args.output is None:
         raise UserError("--output is required (the pose file to write)")
     localize_args = (args.reference, args.reference_images, args.queries)
+    eval_path = args.output.with_name(args.output.stem + "_eval.json")
+    if args.evaluate is not None and not args.overwrite:
+        localize.check_free([eval_path])
     if any(a is not None for a in localize_args):
         if any(a is None for a in localize_args):
             raise UserError("--reference, --reference-images and --queries go together")
@@ -102,6 +109,7 @@ def _body(args: argparse.Namespace) -> int:
             query_images=args.query_images,
             reference_db=args.reference_db,
             weights=args.weights,
+            overwrite=args.overwrite,
         )
         summary = json.loads(localize.log_path(args.output).read_text())["summary"]
         print(f"localized {summary['localized']} of {summary['queries']} queries: {args.output}")
@@ -113,11 +121,10 @@ def _body(args: argparse.Namespace) -> int:
         result = pose_eval.evaluate_poses(
             pose_eval.read_poses(args.output), pose_eval.read_poses(args.evaluate)
         )
-        out = args.output.with_name(args.output.stem + "_eval.json")
-        out.write_text(json.dumps(result, indent=2))
+        eval_path.write_text(json.dumps(result, indent=2))
         shown = pose_eval.format_recall(result)
         print(f"{result['localized']}/{result['queries']} localized; {shown}")
-        print(f"per-query errors: {out}")
+        print(f"per-query errors: {eval_path}")
     return 0
 
 

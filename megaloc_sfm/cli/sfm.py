@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,13 +46,66 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def merge_user_conf(
+    conf: Mapping[str, Any], override: Mapping[str, Any] | None, source: str
+) -> dict[str, Any]:
+    """``merge_conf`` whose errors name the user's key and where it came from.
+
+    ``source`` is e.g. ``"(from --set)"`` or ``"in configs/my.yaml"``: an unknown
+    key reads "unknown option 'features.foo' (from --set); known options here: ...".
+    """
+    from ..config import ConfigError, merge_conf
+
+    out = merge_conf(conf, {}, "")
+    for key, value in (override or {}).items():
+        if key not in out:
+            known = ", ".join(sorted(map(str, out)))
+            raise ConfigError(f"unknown option '{key}' {source}; known options here: {known}")
+        try:
+            out.update(merge_conf({key: out[key]}, {key: value}, "").items())
+        except ConfigError as err:
+            msg = str(err).replace("unknown option '.", "unknown option '", 1)
+            if "'; known" in msg:
+                msg = msg.replace("'; known", f"' {source}; known", 1)
+            else:
+                msg = f"{msg} ({source})"
+            raise ConfigError(msg) from None
+    return out
+
+
+def user_conf(
+    default: Mapping[str, Any], config: Path | None, dotlist: Sequence[str]
+) -> dict[str, Any]:
+    """``default`` with the YAML file ``config``, then the ``--set`` items, on top.
+
+    Each source is checked against ``default`` on its own (errors name the
+    source); then they are combined, so that both may fill the same open slot
+    (e.g. pycolmap options under ``matching.verification``).
+    """
+    from ..config import load_yaml, parse_dotlist
+
+    from_file = load_yaml(config) if config else {}
+    from_set = parse_dotlist(list(dotlist))
+    merge_user_conf(default, from_file, f"in {config}")
+    merge_user_conf(default, from_set, "(from --set)")
+    return merge_user_conf(default, _deep_update(from_file, from_set), "")
+
+
+def _deep_update(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _deep_update(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
 def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The config file, then --set, then the dedicated options (strictly merged later)."""
     from ..colmap.sfm import default_conf
-    from ..config import load_yaml, merge_conf, parse_dotlist
 
-    conf = merge_conf(default_conf, load_yaml(args.config) if args.config else {}, "config")
-    conf = merge_conf(conf, parse_dotlist(args.set), "set")
+    conf = user_conf(default_conf, args.config, args.set)
     flags: dict[str, Any] = {
         "num_pairs": args.num,
         "retrieval": args.retrieval,

@@ -37,6 +37,10 @@ default_conf: dict[str, Any] = {
     "max_distance": 0.7,
     "ransac_threshold": 12.0,  # px, LO-RANSAC inlier threshold
     "min_inliers": 12,
+    # with the pose, refine the focal length / the distortion (extra) params of queries whose
+    # intrinsics are a guess (EXIF, a reference camera, the default); a query list's are kept
+    "refine_focal": True,
+    "refine_extra_params": False,
     "fallback": "none",  # none | top1 (the top-1 reference pose for failed queries)
     "seed": 0,  # RANSAC random seed (-1: random)
 }
@@ -46,6 +50,19 @@ REF_DESCRIPTORS = "global-feats-megaloc.h5"
 
 class LocalizationError(UserError):
     """Missing reference data, or a reference model that does not match its database."""
+
+
+class OutputExistsError(LocalizationError):
+    """An output file exists and ``overwrite`` was not asked for."""
+
+
+def check_free(paths: Sequence[Path]) -> None:
+    """Refuse when any of ``paths`` exists (the caller did not ask to overwrite)."""
+    for path in paths:
+        if Path(path).exists():
+            raise OutputExistsError(
+                f"{path} exists; pass --overwrite to replace it or choose another --output"
+            )
 
 
 def find_reference_database(reference: Path, database: Path | None = None) -> Path:
@@ -180,8 +197,8 @@ def localize_one(
     est.ransac.random_seed = int(conf["seed"])
     est.estimate_focal_length = qcam.estimate_focal
     ref = pycolmap.AbsolutePoseRefinementOptions()
-    ref.refine_focal_length = qcam.refine_focal
-    ref.refine_extra_params = qcam.refine_focal
+    ref.refine_focal_length = qcam.refine_focal and bool(conf["refine_focal"])
+    ref.refine_extra_params = qcam.refine_focal and bool(conf["refine_extra_params"])
     result = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)
     if result is None:
         return {**out, "success": False, "inliers": 0, "reason": "RANSAC found no pose"}
@@ -209,12 +226,14 @@ def main(
     reference_db: Path | None = None,
     weights: str | Path | None = None,
     model: Any | None = None,
+    overwrite: bool = False,
 ) -> Path:
     """Localize ``queries`` (a folder, or an hloc query list) in ``reference``; returns ``output``.
 
     Writes ``output`` (``name qw qx qy qz tx ty tz``, world to camera, localized
     queries only) and ``<output stem>_log.json`` (every query: retrieved names,
-    inliers, success, intrinsics source).
+    inliers, success, intrinsics source). Either existing is refused (before
+    any work) unless ``overwrite``.
     """
     from ..io.images import list_images
     from .pose_eval import rotmat_to_quat, write_poses
@@ -223,6 +242,8 @@ def main(
     if conf["fallback"] not in ("none", "top1"):
         raise UserError(f"--fallback must be none or top1; got {conf['fallback']!r}")
     reference, output = Path(reference), Path(output)
+    if not overwrite:
+        check_free([output, log_path(output)])
     rec = read_model(reference)
     db_path = find_reference_database(reference, reference_db)
     feat = dict(conf["features"])

@@ -33,6 +33,10 @@ class PairsFileError(UserError):
     """A pairs file with names that are not in the database, or a malformed line."""
 
 
+class MatchingIncompleteError(UserError):
+    """pycolmap returned before every listed pair was matched and verified."""
+
+
 def write_pairs(path: Path, pairs: Sequence[tuple[str, str]]) -> Path:
     """Write ``name_a name_b`` lines atomically, replacing ``path`` (the caller owns it)."""
     from ..io.pairs import write_pairs as shared_write
@@ -82,6 +86,11 @@ def match_database(conf: Mapping[str, Any], database: Path, pairs_path: Path) ->
 
     Returns ``{"pairs": listed, "matched": pairs with raw matches,
     "verified": pairs with a verified two-view geometry}``.
+
+    Raises:
+        MatchingIncompleteError: a listed pair has no matches or no two-view
+            geometry in the database afterwards (pycolmap stopped early, e.g.
+            interrupted), so that the stage is not recorded as done.
     """
     pairs = unique_pairs(read_pairs(pairs_path))
     with pycolmap.Database.open(database) as db:
@@ -105,11 +114,32 @@ def match_database(conf: Mapping[str, Any], database: Path, pairs_path: Path) ->
         device=device(conf["device"]),
     )
     with pycolmap.Database.open(database) as db:
+        missing = missing_pairs(db, pairs)
+        if missing:
+            a, b = missing[0]
+            raise MatchingIncompleteError(
+                f"matching stopped before every pair was matched: {len(missing)} of "
+                f"{len(pairs)} pairs of {pairs_path.name} (e.g. {a} {b}) are not in {database}; "
+                "rerun to redo the matching"
+            )
         return {
             "pairs": len(pairs),
             "matched": int(db.num_matched_image_pairs()),
             "verified": int(db.num_verified_image_pairs()),
         }
+
+
+def missing_pairs(db: pycolmap.Database, pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
+    """The pairs without a matches entry or a two-view geometry entry in ``db``.
+
+    pycolmap writes both for every pair it processed, even with no match.
+    """
+    ids = {im.name: im.image_id for im in db.read_all_images()}
+    return [
+        (a, b)
+        for a, b in pairs
+        if not (db.exists_matches(ids[a], ids[b]) and db.exists_two_view_geometry(ids[a], ids[b]))
+    ]
 
 
 def match_sift(

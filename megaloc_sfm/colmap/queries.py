@@ -36,7 +36,7 @@ class QueryCamera:
     camera: pycolmap.Camera
     source: str  # "list", "exif", "reference camera N" or "default"
     estimate_focal: bool  # let RANSAC estimate the focal length (no prior at all)
-    refine_focal: bool  # refine focal (and distortion) with the pose
+    refine_focal: bool  # a guess: refine focal (and with refine_extra_params distortion)
 
 
 def read_query_list(path: Path) -> dict[str, ListedCamera]:

@@ -2,8 +2,11 @@
 
 Every stage writes its outputs into one folder and records an input
 fingerprint in ``stages.json``; a rerun skips the stages whose outputs exist
-and whose inputs and settings are unchanged. Files in the folder that no
-earlier run recorded are never replaced unless ``overwrite`` is set.
+and whose inputs and settings are unchanged. A stage is recorded as started
+(with the files it writes) before it writes them, so a rerun after an
+interruption redoes it. Files in the folder that no earlier run recorded are
+never replaced unless ``overwrite`` is set; every stage's files are checked
+before anything is written.
 """
 
 from __future__ import annotations
@@ -47,6 +50,8 @@ SUMMARY_NAME = "summary.json"
 CONFIG_NAME = "config.yaml"
 PLOT_NAME = "sfm-topdown.png"
 LOG_PREFIX = "pycolmap-"
+WORK_NAME = "mapper-work"
+RUN_RECORD = "run"  # the stages.json entry that owns the files of the run as a whole
 
 
 class OutputExistsError(UserError):
@@ -101,18 +106,46 @@ class _Runner:
         self.built: dict[str, float] = {}  # the run that built each output
         self.skipped: list[str] = []
 
+    def foreign(self, plan: Mapping[str, Sequence[Path]]) -> list[Path]:
+        """The files in ``plan`` (stage -> files it writes) that exist but no run recorded."""
+        # a folder from before the run files were recorded: its stages.json vouches for them
+        legacy = bool(self.state.data) and RUN_RECORD not in self.state.data
+        return [
+            p
+            for name, paths in plan.items()
+            for p in paths
+            if p.exists() and not self.state.owns(name, p) and not (legacy and name == RUN_RECORD)
+        ]
+
+    def check_foreign(self, plan: Mapping[str, Sequence[Path]]) -> list[Path]:
+        """Refuse (before anything is written) when a file of any stage is foreign.
+
+        Returns the foreign files (replaced, as ``overwrite`` allows).
+        """
+        found = self.foreign(plan)
+        if found and not self.overwrite:
+            more = f" (and {len(found) - 1} more: {', '.join(p.name for p in found[1:4])})"
+            raise OutputExistsError(
+                f"{found[0]} exists but no earlier megaloc-sfm run in this folder recorded it"
+                f"{more if len(found) > 1 else ''}; pass --overwrite to replace it or choose "
+                "another --outputs"
+            )
+        return found
+
     def stage(
         self,
         name: str,
         key: str,
         outputs: Sequence[Path],
         body: Callable[[], dict[str, Any]],
-        creates: bool = True,
+        owns: Sequence[Path] | None = None,
     ) -> dict[str, Any]:
         """Run ``body`` unless ``name`` is recorded with ``key`` and ``outputs`` exist.
 
-        ``creates``: the stage makes ``outputs`` (so an unrecorded one is foreign);
-        False for a stage that adds to an earlier stage's file.
+        ``owns``: the files the stage writes (default ``outputs``; empty for a
+        stage that adds to an earlier stage's file). They are recorded as the
+        stage's before ``body`` runs, and the stage as done only after it
+        returns: an interrupted stage is redone by the next run.
         """
         if self.state.is_done(name, key, outputs):
             logger.info("stage %s: up to date, skipped", name)
@@ -120,18 +153,13 @@ class _Runner:
             self.seconds[name] = 0.0
             self.built[name] = float(self.state.data[name].get("seconds", 0.0))
             return dict(self.state.data[name].get("info", {}))
-        foreign = [p for p in outputs if creates and p.exists() and name not in self.state.data]
-        if foreign and not self.overwrite:
-            raise OutputExistsError(
-                f"{foreign[0]} exists but no earlier megaloc-sfm run in this folder recorded it; "
-                "pass --overwrite to replace it or choose another --outputs"
-            )
-        self.state.forget(name)
+        owns = list(outputs if owns is None else owns)
+        self.state.start(name, owns)
         logger.info("stage %s ...", name)
         tic = time.perf_counter()
         info = body()
         self.seconds[name] = self.built[name] = round(time.perf_counter() - tic, 3)
-        self.state.mark(name, key, info=info, seconds=self.seconds[name])
+        self.state.mark(name, key, owns=owns, info=info, seconds=self.seconds[name])
         return info
 
 
@@ -158,23 +186,40 @@ def main(
     check_conf(conf)
     images, outputs = Path(images), Path(outputs)
     names = list_images(images, image_list)
+    retrieval = conf["retrieval"]
+    desc_path = outputs / DESCRIPTORS_NAME
+    pairs_path = outputs / pairs_name(conf)
+    database = outputs / DATABASE_NAME
+    sfm_dir = outputs / SFM_NAME
+    work = outputs / WORK_NAME
+    run_files = [outputs / n for n in (CONFIG_NAME, SUMMARY_NAME, PLOT_NAME)]
+
+    # every stage's files are checked before anything is written
+    run = _Runner(outputs, overwrite)
+    plan: dict[str, list[Path]] = {
+        RUN_RECORD: run_files,
+        "descriptors": [desc_path] if retrieval == "megaloc" else [],
+        "pairs": [pairs_path],
+        "features": [database],
+        "mapping": [sfm_dir, work],
+    }
+    replaced = run.check_foreign(plan)
     outputs.mkdir(parents=True, exist_ok=True)
+    run.state.start(RUN_RECORD, run_files)
     save_yaml(conf, outputs / CONFIG_NAME)
     log_file = start_colmap_log(outputs)
-    run = _Runner(outputs, overwrite)
     img_key = _images_key(images, names)
-    retrieval = conf["retrieval"]
 
     # 1. global descriptors (megaloc retrieval only)
-    desc_path = outputs / DESCRIPTORS_NAME
     desc_key = fingerprint({"d": conf["descriptors"], "w": str(weights), "img": img_key})
     if retrieval == "megaloc":
         desc_conf_key = fingerprint({"d": conf["descriptors"], "w": str(weights)})
         before = run.state.data.get("descriptors", {}).get("info", {}).get("conf_key")
 
         def make_descriptors() -> dict[str, Any]:
-            # same settings: complete the file (new images only); other settings: start anew
-            fresh = before is not None and before != desc_conf_key
+            # same settings: complete the file (new images, or those an interrupted run
+            # did not reach); other settings, or a foreign file replaced: start anew
+            fresh = (before is not None and before != desc_conf_key) or desc_path in replaced
             info = megaloc_descriptors(
                 conf["descriptors"],
                 images,
@@ -186,10 +231,9 @@ def main(
             )
             return {**info, "conf_key": desc_conf_key}
 
-        run.stage("descriptors", desc_key, [desc_path], make_descriptors, creates=False)
+        run.stage("descriptors", desc_key, [desc_path], make_descriptors)
 
     # 2. pairs
-    pairs_path = outputs / pairs_name(conf)
     pair_conf = {k: conf[k] for k in ("retrieval", "num_pairs", "sequential_overlap", "pairs")}
     pair_inputs = [desc_path] if retrieval == "megaloc" else []
     pairs_key = fingerprint({"p": pair_conf, "names": names}, pair_inputs)
@@ -207,11 +251,11 @@ def main(
 
     pair_info = run.stage("pairs", pairs_key, [pairs_path], make_pairs)
 
-    # 3. SIFT features into the database
-    database = outputs / DATABASE_NAME
+    # 3. SIFT features into the database (a partial one of an interrupted run is redone)
     feat_key = fingerprint({"f": _settings(conf["features"]), "img": img_key})
 
     def make_features() -> dict[str, Any]:
+        run.state.forget("matching")  # its matches go with the old database
         for suffix in ("", "-wal", "-shm"):
             Path(str(database) + suffix).unlink(missing_ok=True)
         features.extract_database(conf["features"], images, database, names)
@@ -219,7 +263,8 @@ def main(
 
     run.stage("features", feat_key, [database], make_features)
 
-    # 4. matching of exactly those pairs, with geometric verification
+    # 4. matching of exactly those pairs, with geometric verification; done only when every
+    # listed pair is in the database (a redo clears what an interrupted run left)
     match_key = fingerprint({"m": _settings(conf["matching"]), "f": feat_key}, [pairs_path])
 
     def make_matches() -> dict[str, Any]:
@@ -228,20 +273,19 @@ def main(
             db.clear_two_view_geometries()
         return matching.match_database(conf["matching"], database, pairs_path)
 
-    match_info = run.stage("matching", match_key, [database], make_matches, creates=False)
+    match_info = run.stage("matching", match_key, [database], make_matches, owns=[])
 
     # 5. mapping
-    sfm_dir = outputs / SFM_NAME
     map_key = fingerprint({"m": _settings(conf["mapping"]), "k": match_key})
 
     def make_models() -> dict[str, Any]:
-        work = outputs / "mapper-work"
+        _remove_tree(work)  # what an interrupted run left
         models = reconstruction.run_mapping(conf["mapping"], database, images, work)
         counts = reconstruction.save_models(models, sfm_dir)  # none: stale files removed
         _remove_tree(work)
         return {"models": counts}
 
-    map_info = run.stage("mapping", map_key, [sfm_dir], make_models)
+    map_info = run.stage("mapping", map_key, [sfm_dir], make_models, owns=[sfm_dir, work])
 
     summary: dict[str, Any] = {
         "images": len(names),

@@ -4,6 +4,10 @@ A stage is skipped when its outputs exist and its fingerprint (a hash of the
 stage settings and of every input file's name, size and mtime) equals the one
 recorded when it last finished. A stage that reruns makes the later ones rerun,
 because their inputs (its outputs) change.
+
+A stage is recorded as *started*, with the files it owns, before it writes
+them, and as finished (with its fingerprint) only after it returns: after an
+interruption a rerun knows those partial files are its own and redoes the stage.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ def fingerprint(conf: Mapping[str, Any], files: Iterable[Path] = ()) -> str:
 
 
 class StageState:
-    """The ``stages.json`` record of finished stages in one output folder."""
+    """The ``stages.json`` record of started and finished stages in one output folder."""
 
     def __init__(self, folder: Path) -> None:
         self.path = Path(folder) / STATE_NAME
@@ -55,18 +59,52 @@ class StageState:
     def is_done(self, stage: str, key: str, outputs: Iterable[Path]) -> bool:
         """True when ``stage`` finished with fingerprint ``key`` and its outputs still exist."""
         entry = self.data.get(stage)
-        return bool(entry and entry.get("key") == key and all(Path(p).exists() for p in outputs))
+        return bool(
+            entry
+            and not entry.get("started")
+            and entry.get("key") == key
+            and all(Path(p).exists() for p in outputs)
+        )
 
-    def mark(self, stage: str, key: str, **info: Any) -> None:
+    def owns(self, stage: str, path: Path) -> bool:
+        """True when a run recorded ``path`` (a file in this folder) as written by ``stage``.
+
+        Records from before ownership was kept (no ``owns`` list) cover every file.
+        """
+        entry = self.data.get(stage)
+        if entry is None:
+            return False
+        owned = entry.get("owns")
+        return owned is None or Path(path).name in owned
+
+    def start(self, stage: str, owns: Iterable[Path]) -> None:
+        """Record that ``stage`` is about to write ``owns`` (before it writes anything).
+
+        The record is not "done": a rerun redoes the stage. The ``info`` of the
+        last finished run is kept (a stage may compare its settings with it).
+        """
+        info = dict(self.data.get(stage, {}).get("info", {}))
+        self.data[stage] = {"started": True, "owns": sorted(Path(p).name for p in owns)}
+        if info:
+            self.data[stage]["info"] = info
+        self._write()
+
+    def mark(self, stage: str, key: str, owns: Iterable[Path] | None = None, **info: Any) -> None:
         """Record that ``stage`` finished (written at once, atomically)."""
-        self.data[stage] = {"key": key, **info}
+        entry: dict[str, Any] = {"key": key, **info}
+        owned = owns if owns is not None else self.data.get(stage, {}).get("owns")
+        if owned is not None:
+            entry["owns"] = sorted(Path(p).name for p in owned)
+        self.data[stage] = entry
+        self._write()
+
+    def forget(self, stage: str) -> None:
+        """Drop the record of ``stage``."""
+        if self.data.pop(stage, None) is not None:
+            self._write()
+
+    def _write(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_text(json.dumps(self.data, indent=2, sort_keys=True))
         tmp.replace(self.path)
-
-    def forget(self, stage: str) -> None:
-        """Drop the record of ``stage`` (before rerunning it)."""
-        if self.data.pop(stage, None) is not None:
-            tmp = self.path.with_name(self.path.name + ".tmp")
-            tmp.write_text(json.dumps(self.data, indent=2, sort_keys=True))
-            tmp.replace(self.path)
