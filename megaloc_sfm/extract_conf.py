@@ -1,0 +1,169 @@
+"""Extraction settings: presets, their checks, and the image preprocessing.
+
+Presets (hloc style, each carrying its output name) are described in
+:mod:`megaloc_sfm.extract`; :func:`preprocess` turns a decoded image into the
+network input.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .config import ConfigError, merge_conf
+from .extract_env import PRECISIONS
+from .models.megaloc import IMAGENET_MEAN, IMAGENET_STD, PATCH
+
+MIN_PATCHES = 65  # SALAD's minimum (the model raises ValueError below it)
+MIN_SIDE = 9 * PATCH  # 126: the smallest square side (9x9 = 81 patches) and long side accepted
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
+
+default_conf: dict[str, Any] = {
+    "output": "global-feats-megaloc",
+    "model": {"name": "megaloc"},
+    "preprocessing": {
+        "resize": 322,  # square side; None to keep the aspect ratio
+        "resize_max": None,  # long side (hloc's resize_max), with resize None
+        "resize_force": False,  # also enlarge images smaller than resize_max
+        "interpolation": "bilinear",
+        "antialias": True,
+        "exif_orientation": True,
+    },
+    "batch_size": 8,
+    "num_workers": 2,
+    "device": "auto",
+    "precision": "fp32",
+    "as_half": False,
+    "fold_every": 2048,
+}
+
+
+def _square(n: int) -> dict[str, Any]:
+    return merge_conf(
+        default_conf, {"output": f"global-feats-megaloc-{n}", "preprocessing": {"resize": n}}
+    )
+
+
+def _max(n: int) -> dict[str, Any]:
+    return merge_conf(
+        default_conf,
+        {
+            "output": f"global-feats-megaloc-max{n}",
+            "preprocessing": {"resize": None, "resize_max": n},
+        },
+    )
+
+
+confs: dict[str, dict[str, Any]] = {
+    "megaloc": copy.deepcopy(default_conf),
+    "megaloc-224": _square(224),
+    "megaloc-168": _square(168),
+    "megaloc-max224": _max(224),
+    "megaloc-max322": _max(322),
+    "megaloc-max512": _max(512),
+    "megaloc-max1024": _max(1024),
+}
+
+
+def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """A preset by name (any ``megaloc-<N>``/``megaloc-max<N>``), or a dict merged strictly."""
+    if conf is None:
+        return copy.deepcopy(default_conf)
+    if isinstance(conf, str):
+        if conf in confs:
+            return copy.deepcopy(confs[conf])
+        m = re.fullmatch(r"megaloc-(max)?(\d+)", conf)
+        if not m:
+            raise ConfigError(
+                f"unknown preset '{conf}'; known: {', '.join(confs)} (or megaloc-<N>, "
+                "megaloc-max<N>)"
+            )
+        out = _max(int(m.group(2))) if m.group(1) else _square(int(m.group(2)))
+    else:
+        out = merge_conf(default_conf, conf)
+    validate(out)
+    return out
+
+
+def validate(conf: Mapping[str, Any]) -> None:
+    """Raise ConfigError on values the stage cannot use."""
+    p = conf["preprocessing"]
+    if p["resize"] is not None and p["resize_max"] is not None:
+        raise ConfigError("set either preprocessing.resize or preprocessing.resize_max, not both")
+    # resize_max only shrinks: the network input of a square image has at most
+    # (resize_max / 14)^2 patches, so both settings need a side of at least 126.
+    where = {
+        "resize": "the side of the square preset megaloc-{v}",
+        "resize_max": "--resize-max {v}, the long side of the preset megaloc-max{v}",
+    }
+    for key in ("resize", "resize_max"):
+        v = p[key]
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int) or v < MIN_SIDE:
+            raise ConfigError(
+                f"preprocessing.{key}={v!r} ({where[key].format(v=v)}) is not usable: MegaLoc "
+                f"needs an integer of at least {MIN_SIDE} (9 patches of {PATCH} pixels)"
+            )
+    dev = conf.get("device", "auto")
+    if not isinstance(dev, str) or not _DEVICE.fullmatch(dev):
+        raise ConfigError(
+            f"--device {dev!r} (conf 'device') is not a device: use auto, cpu, cuda or cuda:N"
+        )
+    if p["interpolation"] not in ("bilinear", "bicubic", "area", "nearest"):
+        raise ConfigError(f"preprocessing.interpolation '{p['interpolation']}' is not supported")
+    if conf["precision"] not in PRECISIONS:
+        raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}")
+    if int(conf["batch_size"]) < 1 or int(conf["num_workers"]) < 0:
+        raise ConfigError("batch_size must be >= 1 and num_workers >= 0")
+
+
+def target_size(height: int, width: int, prep: Mapping[str, Any]) -> tuple[int, int]:
+    """The network input size ``(H, W)`` for an image of ``height x width``.
+
+    Both sides are multiples of 14 with at least 65 patches in all.
+    """
+    if prep["resize"] is not None:
+        side = max(1, round(prep["resize"] / PATCH)) * PATCH
+        return side, side
+    scale = 1.0
+    if prep["resize_max"] is not None:
+        scale = prep["resize_max"] / max(height, width)
+        if scale > 1.0 and not prep["resize_force"]:
+            scale = 1.0
+    ph = max(1, round(height * scale / PATCH))
+    pw = max(1, round(width * scale / PATCH))
+    if ph * pw < MIN_PATCHES:  # very small or elongated images: grow the short side
+        if ph <= pw:
+            ph = max(ph, math.ceil(MIN_PATCHES / pw))
+        else:
+            pw = max(pw, math.ceil(MIN_PATCHES / ph))
+        while ph * pw < MIN_PATCHES:
+            ph, pw = ph + 1, pw + 1
+    return ph * PATCH, pw * PATCH
+
+
+def preprocess(image: np.ndarray, conf: Mapping[str, Any]) -> torch.Tensor:
+    """``uint8 [H, W, 3]`` RGB -> normalised float ``[3, H', W']`` (see :func:`target_size`).
+
+    ``conf`` is the stage conf or its ``preprocessing`` part.
+    """
+    prep = conf.get("preprocessing", conf)
+    x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+    size = target_size(image.shape[0], image.shape[1], prep)
+    if size != tuple(x.shape[-2:]):
+        mode = prep["interpolation"]
+        kwargs: dict[str, Any] = {"mode": mode}
+        if mode in ("bilinear", "bicubic"):
+            kwargs.update(align_corners=False, antialias=bool(prep["antialias"]))
+        x = F.interpolate(x[None], size=size, **kwargs)[0]
+    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    return (x - mean) / std
