@@ -1,7 +1,9 @@
 """MegaLoc inference speed and peak memory: fused (ours) versus the naive formulation.
 
-Each configuration runs in its own subprocess so that peak memory (RSS on the
-CPU, ``max_memory_allocated`` on CUDA) is its own. Prints a table and, with
+Each configuration runs in its own subprocess so that peak memory is its own:
+on the CPU the peak RSS during inference (reset after the weights are built,
+through Linux's ``clear_refs``; "infer MB" is the part above the RSS at the
+start of inference), on CUDA ``max_memory_allocated``. Prints a table and, with
 ``--json``, writes the figures; ratios are against the naive float32 variant
 measured in the same run.
 
@@ -50,15 +52,54 @@ def measure(device: str, fused: bool, precision: str, batch: int, size: int, ite
     out = step()  # warm-up
     if device == "cuda":
         torch.cuda.reset_peak_memory_stats()
-    start = time.perf_counter()
+    else:
+        base = reset_peak_rss()
+    times = []
     for _ in range(iters):
+        start = time.perf_counter()
         out = step()
-    seconds = (time.perf_counter() - start) / iters
+        times.append(time.perf_counter() - start)
+    seconds = min(times)  # best of the runs: the least disturbed by other work on the machine
     if device == "cuda":
         peak = torch.cuda.max_memory_allocated() / 2**20
+        extra = peak - torch.cuda.memory_allocated() / 2**20
     else:
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"images_per_s": batch / seconds, "peak_mb": peak, "descriptors": out.cpu().tolist()}
+        peak = peak_rss_mb()
+        extra = peak - base
+    return {
+        "images_per_s": batch / seconds,
+        "peak_mb": peak,
+        "inference_mb": extra,
+        "descriptors": out.cpu().tolist(),
+    }
+
+
+def reset_peak_rss() -> float:
+    """Reset this process's peak RSS (Linux ``clear_refs``); return the RSS now, in MB.
+
+    Without it the peak would be that of building the weights, not of inference.
+    """
+    try:
+        with open("/proc/self/clear_refs", "w") as fd:
+            fd.write("5")
+    except OSError:  # not Linux: fall back to the lifetime peak
+        return 0.0
+    return _status_mb("VmRSS")
+
+
+def peak_rss_mb() -> float:
+    try:
+        return _status_mb("VmHWM")
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _status_mb(key: str) -> float:
+    with open("/proc/self/status") as fd:
+        for line in fd:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024
+    raise OSError(f"{key} not in /proc/self/status")
 
 
 def run_child(args: argparse.Namespace, fused: bool, precision: str, batch: int) -> dict:
@@ -74,7 +115,7 @@ def main() -> None:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8, 32])
     parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=PRECISIONS)
     parser.add_argument("--size", type=int, default=322)
-    parser.add_argument("--iters", type=int, default=3)
+    parser.add_argument("--iters", type=int, default=3, help="timed runs; the best is kept")
     parser.add_argument("--json", default=None, help="write the figures here")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -97,6 +138,7 @@ def main() -> None:
                     "variant": f"fused {precision}",
                     "images_per_s": res["images_per_s"],
                     "peak_mb": res["peak_mb"],
+                    "inference_mb": res["inference_mb"],
                     "speedup_vs_naive_fp32": res["images_per_s"] / naive["images_per_s"],
                     "max_abs_diff": float((d - ref).abs().max()),
                     "min_cosine": float(torch.nn.functional.cosine_similarity(d, ref).min()),
@@ -108,6 +150,7 @@ def main() -> None:
                 "variant": "naive fp32",
                 "images_per_s": naive["images_per_s"],
                 "peak_mb": naive["peak_mb"],
+                "inference_mb": naive["inference_mb"],
                 "speedup_vs_naive_fp32": 1.0,
                 "max_abs_diff": 0.0,
                 "min_cosine": 1.0,
@@ -121,13 +164,14 @@ def main() -> None:
         f"{torch.get_num_threads()} threads), torch {torch.__version__}, {date.today()}"
     )
     print(
-        f"{'batch':>5} {'variant':<12} {'img/s':>8} {'peak MB':>8} {'x naive':>8} "
-        f"{'max|diff|':>10} {'min cos':>9}"
+        f"{'batch':>5} {'variant':<12} {'img/s':>8} {'peak MB':>8} {'infer MB':>8} "
+        f"{'x naive':>8} {'max|diff|':>10} {'min cos':>9}"
     )
     for r in rows:
         print(
             f"{r['batch']:>5} {r['variant']:<12} {r['images_per_s']:>8.2f} {r['peak_mb']:>8.0f} "
-            f"{r['speedup_vs_naive_fp32']:>8.2f} {r['max_abs_diff']:>10.2e} {r['min_cosine']:>9.5f}"
+            f"{r['inference_mb']:>8.0f} {r['speedup_vs_naive_fp32']:>8.2f} "
+            f"{r['max_abs_diff']:>10.2e} {r['min_cosine']:>9.5f}"
         )
     if args.json:
         meta = {"device": args.device, "machine": machine, "date": str(date.today())}
