@@ -115,7 +115,13 @@ def matching_options(
 
 
 def verification_options(overrides: Mapping[str, Any] | None) -> pycolmap.TwoViewGeometryOptions:
-    return apply_options(pycolmap.TwoViewGeometryOptions(), overrides, "colmap.verification")
+    """Two-view verification options; its RANSAC is seeded (0) so that reruns verify alike.
+
+    ``ransac.random_seed: -1`` in the overrides restores pycolmap's random seeding.
+    """
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.random_seed = 0
+    return apply_options(opts, overrides, "colmap.verification")
 
 
 def reader_options(
