@@ -67,6 +67,9 @@ def reference(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
             "--retrieval",
             "exhaustive",
             *COMMON,
+            # with 8 photos, 32809961 has 15-30 inliers to the others: let it register
+            "mapping.incremental.mapper.abs_pose_min_num_inliers=15",
+            "mapping.incremental.mapper.abs_pose_min_inlier_ratio=0.1",
         ]
     )
     assert rc == 0
