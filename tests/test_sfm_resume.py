@@ -31,7 +31,13 @@ def small_images(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Pa
 def _run(images: Path, out: Path, *extra: str) -> int:
     """megaloc-sfm on ``images``, with seeded verification RANSAC (reproducible models)."""
     seeded = out.parent / "seeded.yaml"
-    seeded.write_text("matching:\n  verification:\n    ransac:\n      random_seed: 0\n")
+    # Seeded verification, and registration thresholds that let all 4 photos in whatever the
+    # thread count (the default 30 inliers leaves one photo out with 1 thread, not with 2).
+    seeded.write_text(
+        "matching:\n  verification:\n    ransac:\n      random_seed: 0\n"
+        "mapping:\n  incremental:\n    mapper:\n"
+        "      abs_pose_min_num_inliers: 15\n      abs_pose_min_inlier_ratio: 0.1\n"
+    )
     return sfm_cli.main(
         [
             "--images",
