@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .plotting import pyplot, save_figure
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["pair_matrix", "plot_pair_matrix", "save_pair_rows", "visualize_pairs"]
@@ -70,12 +72,9 @@ def plot_pair_matrix(
     The picture is ``size_inches * dpi`` pixels square. Image names label the
     axes when there are at most 40; otherwise the axes show sorted indices.
     """
-    import matplotlib
-
     from .viz import _shorten
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
 
@@ -126,13 +125,9 @@ def plot_pair_matrix(
                 fontsize=8,
                 frameon=False,
             )
-        fig.tight_layout()
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=dpi, format="png")
+        return save_figure(fig, path, dpi)
     finally:
         plt.close(fig)
-    return path
 
 
 def save_pair_rows(

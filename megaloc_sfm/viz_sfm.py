@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from .plotting import pyplot, save_figure
+
 logger = logging.getLogger(__name__)
 
 _AGREE = 0.5  # |mean of unit up vectors| above which the cameras agree on "up"
@@ -129,10 +131,7 @@ def plot_reconstruction_topdown(
     points so that a few far outliers do not shrink the scene. The picture is
     ``size_inches * dpi`` pixels square.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     rec = _load(reconstruction)
     names, centers, ups, dirs = camera_poses(rec)
@@ -195,10 +194,6 @@ def plot_reconstruction_topdown(
         ax.set_ylabel("reconstruction units")
         ax.set_title(title or f"top-down view: {len(names)} cameras, {len(rec.points3D)} points")
         ax.grid(True, lw=0.3, alpha=0.5)
-        fig.tight_layout()
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=dpi, format="png")
+        return save_figure(fig, path, dpi)
     finally:
         plt.close(fig)
-    return path
