@@ -112,6 +112,19 @@ def sample_groups(
     return [choose(rng, g, per_place) for g in choose(rng, usable, places)]
 
 
+class GroupSource(TrainSource):
+    """Places given as lists of images (``self.groups``), drawn with :func:`sample_groups`."""
+
+    groups: list[list[ImageRef]]
+
+    @property
+    def num_places(self) -> int:
+        return len(self.groups)
+
+    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
+        return sample_groups(rng, self.groups, places, per_place)
+
+
 def require_dir(path: str | Path, what: str) -> Path:
     """``path`` as a Path, or DatasetError naming ``what`` when it is not a folder."""
     path = Path(path)

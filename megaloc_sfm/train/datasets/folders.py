@@ -17,14 +17,12 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from .base import DatasetError, ImageRef, TrainSource, require_dir, sample_groups
+from .base import DatasetError, GroupSource, ImageRef, TrainSource, require_dir
 
 default_conf: dict[str, Any] = {"root": None, "min_images": 4}
 
 
-class FoldersSource(TrainSource):
+class FoldersSource(GroupSource):
     """Places = folders of images."""
 
     name = "folders"
@@ -45,13 +43,6 @@ class FoldersSource(TrainSource):
                 "dataset needs one folder per place (root/place_name/*.jpg)"
             )
         self.groups = list(self.places.values())
-
-    @property
-    def num_places(self) -> int:
-        return len(self.groups)
-
-    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
-        return sample_groups(rng, self.groups, places, per_place)
 
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:

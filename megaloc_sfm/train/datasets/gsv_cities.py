@@ -16,9 +16,7 @@ import csv
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from .base import DatasetError, ImageRef, TrainSource, require_dir, sample_groups
+from .base import DatasetError, GroupSource, ImageRef, TrainSource, require_dir
 
 default_conf: dict[str, Any] = {"root": None, "cities": None, "min_images": 4}
 
@@ -51,7 +49,7 @@ def read_city(root: Path, city: str) -> dict[int, list[ImageRef]]:
     return places
 
 
-class GSVCitiesSource(TrainSource):
+class GSVCitiesSource(GroupSource):
     """Places of the GSV-Cities dataframes (ids are per city)."""
 
     name = "gsv_cities"
@@ -70,13 +68,6 @@ class GSVCitiesSource(TrainSource):
         missing = [r.path for g in self.groups[:50] for r in g if not r.path.is_file()]
         if missing:
             raise DatasetError(f"GSV-Cities image not found: {missing[0]} (wrong root?)")
-
-    @property
-    def num_places(self) -> int:
-        return len(self.groups)
-
-    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
-        return sample_groups(rng, self.groups, places, per_place)
 
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:
