@@ -108,18 +108,55 @@ def spawn(kind: str, n: int, h5: Path, out: Path, extra: list[str] = ()) -> dict
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def agreement(a: Path, b: Path) -> float:
-    """Fraction of queries whose partner lists are identical in order (the files' pairs)."""
+def _rows(path: Path) -> dict[str, list[str]]:
     from megaloc_sfm.io.pairs import read_pairs
 
-    def rows(p):
-        out: dict[str, list[str]] = {}
-        for q, d in read_pairs(p):
-            out.setdefault(q, []).append(d)
-        return out
+    out: dict[str, list[str]] = {}
+    for q, d in read_pairs(path):
+        out.setdefault(q, []).append(d)
+    return out
 
-    ra, rb = rows(a), rows(b)
-    return sum(ra[q] == rb.get(q) for q in ra) / max(1, len(ra))
+
+def agreement(a: Path, b: Path, n: int, tol: float = 1e-6) -> dict:
+    """How far the bf16 pairs ``b`` agree with the fp32 pairs ``a`` (the files' partner lists).
+
+    ``identical``: fraction of queries with the same partners in the same order.
+    ``within_rounding``: fraction whose lists, re-scored exactly (float64), have the same score
+    at every rank within ``tol``: where they differ, they differ only in the order of partners
+    whose scores tie to float32 rounding (the fp32 order itself then depends on the summation
+    order of the product, i.e. on the block sizes). ``max_deficit``: the largest amount by which
+    a bf16 list's exact score at some rank falls below the fp32 list's (0 when it never does).
+    """
+    import torch
+
+    ra, rb = _rows(a), _rows(b)
+    differ = [q for q in ra if ra[q] != rb.get(q)]
+    res = {"identical": 1 - len(differ) / max(1, len(ra)), "queries_differing": len(differ)}
+    if not differ:
+        return {**res, "within_rounding": 1.0, "max_deficit": 0.0}
+    x = descriptors(n)  # the same seeded descriptors the file was written from
+
+    def exact(q: str, partners: list[str]) -> torch.Tensor:
+        v = x[[int(p[3:9]) for p in partners]].double()  # names are img000123.jpg
+        return v @ x[int(q[3:9])].double()
+
+    deviations, deficits = [], []
+    for q in differ:
+        sa, sb = exact(q, ra[q]), exact(q, rb.get(q, []))
+        if len(sa) != len(sb):
+            deviations.append(float("inf"))
+            deficits.append(float("inf"))
+            continue
+        deviations.append(float((sa - sb).abs().max()))
+        deficits.append(float((sa - sb).max()))
+    within = sum(d <= tol for d in deviations)
+    return {
+        **res,
+        "within_rounding": 1 - (len(differ) - within) / max(1, len(ra)),
+        "max_deviation": max(deviations),
+        "max_deficit": max(0.0, max(deficits)),
+        "tolerance": tol,
+    }
 
 
 def recall(exact: Path, approx: Path) -> float:
@@ -152,7 +189,7 @@ def bench(n: int, work: Path, args: argparse.Namespace) -> dict:
             r = spawn(kind, n, h5, out, extra)
             if key not in row or r["s"] < row[key]["s"]:
                 row[key] = r
-    row["bf16_agreement"] = agreement(fp32, bf16)
+    row["bf16_agreement"] = agreement(fp32, bf16, n)
     if args.faiss:
         for name, fac in (("faiss-flat", "Flat"), ("faiss-ivfpq", args.faiss_factory)):
             out = work / f"{name}_{n}.txt"
@@ -186,7 +223,12 @@ def report(row: dict) -> None:
                 f"  {key:12s} {r['s']:8.2f} s  = {r['s'] / floor:5.2f} x product   "
                 f"peak RSS {r['peak_gb']:.2f} GB = {r['peak_gb'] / limit:.2f} x target{extra}"
             )
-    print(f"  bf16 pairs identical to fp32 for {100 * row['bf16_agreement']:.2f}% of queries")
+    ag = row["bf16_agreement"]
+    print(
+        f"  bf16 pairs identical to fp32 for {100 * ag['identical']:.3f}% of queries, equal up to "
+        f"the order of float32 ties (exact scores within {ag.get('tolerance', 0):g}) for "
+        f"{100 * ag['within_rounding']:.3f}%; largest exact-score deficit {ag['max_deficit']:.2e}"
+    )
 
 
 def main() -> None:

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data"
+PYCOLMAP_THREADS = os.environ.get("MEGALOC_TEST_THREADS", "2")
+"""pycolmap threads in the reconstruction tests; COLMAP's results vary with the thread count
+and from run to run with several threads, so the stress check (benchmarks/stress_sfm_tests.sh)
+reruns them with other values."""
 
 
 @pytest.fixture(scope="session")

@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 import pytest
+from conftest import PYCOLMAP_THREADS
 
 from megaloc_sfm.cli import sfm as sfm_cli
 from megaloc_sfm.colmap.state import StageState, fingerprint
@@ -51,7 +52,7 @@ def _run(images: Path, out: Path, *extra: str) -> int:
             "--max-image-size",
             "800",
             "--threads",
-            "2",
+            PYCOLMAP_THREADS,
             "--min-registered",
             "3",
             *extra,

@@ -1,7 +1,10 @@
 """megaloc-sfm and megaloc-localize end to end on the bundled Sacre Coeur photos.
 
-The models are built once per module (SIFT at 800 px, MegaLoc descriptors at
-224 px with the fill-rule weights) and shared by the tests.
+The models are built once per module (SIFT at the photos' full size, about
+1080 px, MegaLoc descriptors at 224 px with the fill-rule weights) and shared by
+the tests. At 800 px the 8-image reference was on a knife edge: COLMAP with
+several threads is not reproducible run to run, and one run in CI registered 3
+of 8 photos; at full size 20 runs with 1 to 16 threads registered all 8.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+from conftest import PYCOLMAP_THREADS
 
 from megaloc_sfm.cli import localize as localize_cli
 from megaloc_sfm.cli import sfm as sfm_cli
@@ -22,9 +26,9 @@ from megaloc_sfm.io.pairs import read_pairs
 QUERIES = ("02928139_3448003521.jpg", "10265353_3838484249.jpg")
 COMMON = [
     "--max-image-size",
-    "800",
+    "1600",
     "--threads",
-    "2",
+    PYCOLMAP_THREADS,
     "--set",
     "descriptors.preset=megaloc-max224",
     "mapping.seed=0",
@@ -73,6 +77,8 @@ def reference(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
         ]
     )
     assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["registered"] == 8, f"the reference registered {s['registered']} of 8: {s}"
     return out
 
 
@@ -137,32 +143,53 @@ def _spread(centres: np.ndarray) -> float:
     return float(np.sqrt(((centres - centres.mean(0)) ** 2).sum(1).mean()))
 
 
-def test_localize_two_held_out_photos(
-    full_run, reference: Path, data_dir: Path, fill_rule_weights: Path, tmp_path: Path
-) -> None:
-    _, full_out, _ = full_run
+def _localize(reference: Path, data_dir: Path, weights: Path, output: Path, *extra: str) -> int:
+    return localize_cli.main(
+        ["--reference", str(reference), "--reference-images", str(data_dir / "sacre_coeur"),
+         "--output", str(output), "--num", "4", "--weights", str(weights),
+         "--set", "descriptors.preset=megaloc-max224", *extra]
+    )  # fmt: skip
+
+
+def _query_dir(tmp_path: Path, data_dir: Path) -> Path:
     qdir = tmp_path / "queries"
     qdir.mkdir()
     for n in QUERIES:
         (qdir / n).symlink_to(data_dir / "sacre_coeur" / n)
+    return qdir
+
+
+@pytest.fixture(scope="module")
+def held_out(full_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The 10-image model with the two query photos deregistered, in megaloc-sfm's layout.
+
+    Its points keep the positions the full model gave them, so the localized query poses can
+    be compared with the full model's poses in the same frame, with no alignment: a check of
+    retrieval + matching + 2D-3D + pose estimation alone, not of how repeatable SfM is.
+    (Two SfM runs of these photos, with and without the queries, differ by up to a few
+    degrees on the shared images, which would swamp the localization error.)
+    """
+    _, full_out, _ = full_run
+    out = tmp_path_factory.mktemp("sacre_coeur_held_out")
+    rec = reconstruction.read_model(full_out / "sfm")
+    for im in list(rec.images.values()):
+        if im.name in QUERIES:
+            rec.deregister_frame(im.frame_id)
+    (out / "sfm").mkdir()
+    rec.write(out / "sfm")
+    for name in ("database.db", "config.yaml"):
+        (out / name).write_bytes((full_out / name).read_bytes())
+    return out
+
+
+def test_localize_against_an_independent_reference(
+    reference: Path, data_dir: Path, fill_rule_weights: Path, tmp_path: Path
+) -> None:
+    """The realistic case: an 8-image model built without the queries."""
     poses_path = tmp_path / "loc" / "poses.txt"
-    rc = localize_cli.main(
-        [
-            "--reference",
-            str(reference / "sfm"),
-            "--reference-images",
-            str(data_dir / "sacre_coeur"),
-            "--queries",
-            str(qdir),
-            "--output",
-            str(poses_path),
-            "--num",
-            "4",
-            "--weights",
-            str(fill_rule_weights),
-            "--set",
-            "descriptors.preset=megaloc-max224",
-        ]
+    qdir = _query_dir(tmp_path, data_dir)
+    rc = _localize(
+        reference / "sfm", data_dir, fill_rule_weights, poses_path, "--queries", str(qdir)
     )
     assert rc == 0
     log = json.loads(localize.log_path(poses_path).read_text())
@@ -182,33 +209,47 @@ def test_localize_two_held_out_photos(
     assert (reference / "global-feats-megaloc.h5").is_file() or (
         reference / "sfm" / "global-feats-megaloc.h5"
     ).is_file()  # cached next to the reference
+    assert len(pose_eval.read_poses(poses_path)) == 2
 
-    full = reconstruction.read_model(full_out / "sfm")
-    ref = reconstruction.read_model(reference / "sfm")
-    full_centres = reconstruction.camera_centers(full)
-    ref_names = reconstruction.registered_names(ref)
-    assert len(ref_names) == 8
-    spread = _spread(np.stack([full_centres[n] for n in ref_names]))
-    sim = pycolmap.align_reconstructions_via_proj_centers(ref, full, 0.05 * spread)
-    assert sim is not None
-    R, t = np.asarray(sim.rotation.matrix()), np.asarray(sim.translation)
-    estimates = {
-        n: pose_eval.transform_pose(p, sim.scale, R, t)
-        for n, p in pose_eval.read_poses(poses_path).items()
-    }
+
+def _gt_poses(full: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     by_name = {im.name: im for im in full.images.values()}
+    out = {}
     for n in QUERIES:
         cam = by_name[n].cam_from_world()
-        gt = (
+        out[n] = (
             pose_eval.rotmat_to_quat(np.asarray(cam.rotation.matrix())),
             np.asarray(cam.translation),
         )
-        dt, dr = pose_eval.pose_error(estimates[n], gt)
+    return out
+
+
+def test_localized_poses_match_the_full_model(
+    full_run, held_out: Path, data_dir: Path, fill_rule_weights: Path, tmp_path: Path
+) -> None:
+    _, full_out, _ = full_run
+    full = reconstruction.read_model(full_out / "sfm")
+    assert reconstruction.read_model(held_out / "sfm").num_reg_images() == 8
+    spread = _spread(np.stack(list(reconstruction.camera_centers(full).values())))
+    gt = _gt_poses(full)
+    poses_path = tmp_path / "loc" / "poses.txt"
+    qdir = _query_dir(tmp_path, data_dir)
+    assert (
+        _localize(held_out / "sfm", data_dir, fill_rule_weights, poses_path, "--queries", str(qdir))
+        == 0
+    )
+    log = json.loads(localize.log_path(poses_path).read_text())["queries"]
+    estimates = pose_eval.read_poses(poses_path)
+    assert set(estimates) == set(QUERIES)
+    for n in QUERIES:
+        assert log[n]["success"] and not set(log[n]["retrieved"]) & set(QUERIES)
+        dt, dr = pose_eval.pose_error(estimates[n], gt[n])
         print(f"{n}: centre error {dt / spread:.2%} of the spread, rotation error {dr:.2f} deg")
-        assert dr < 2.0, (n, dr)
-        assert dt < 0.05 * spread, (n, dt, spread)
+        assert dr < 1.0, (n, dr)
+        assert dt < 0.02 * spread, (n, dt, spread)
 
     # an hloc query list with the intrinsics of the 10-image model, names relative to its folder
+    by_name = {im.name: im for im in full.images.values()}
     qlist = tmp_path / "lists" / "queries_with_intrinsics.txt"
     qlist.parent.mkdir()
     lines = []
@@ -218,37 +259,23 @@ def test_localize_two_held_out_photos(
         lines.append(f"sacre_coeur/{n} {cam.model_name} {cam.width} {cam.height} {params}\n")
     qlist.write_text("".join(lines))
     listed = tmp_path / "loc" / "poses_list.txt"
-    rc = localize_cli.main(
-        ["--reference", str(reference / "sfm"), "--reference-images",
-         str(data_dir / "sacre_coeur"), "--queries", str(qlist), "--query-images", str(data_dir),
-         "--output", str(listed), "--num", "4", "--weights", str(fill_rule_weights),
-         "--set", "descriptors.preset=megaloc-max224"]
-    )  # fmt: skip
-    assert rc == 0
+    extra = ("--queries", str(qlist), "--query-images", str(data_dir))
+    assert _localize(held_out / "sfm", data_dir, fill_rule_weights, listed, *extra) == 0
     log = json.loads(localize.log_path(listed).read_text())["queries"]
     assert [log[f"sacre_coeur/{n}"]["intrinsics"] for n in QUERIES] == ["list", "list"]
-    assert all(e["success"] for e in log.values())
-    for n in QUERIES:  # as given, not refined
+    for n in QUERIES:  # as given, not refined, and at least as accurate
+        entry = log[f"sacre_coeur/{n}"]
         given = [float(v) for v in lines[QUERIES.index(n)].split()[4:]]
-        assert np.allclose(log[f"sacre_coeur/{n}"]["camera"]["params"], given, atol=1e-5)
+        assert entry["success"] and np.allclose(entry["camera"]["params"], given, atol=1e-5)
+        dt, dr = pose_eval.pose_error(pose_eval.read_poses(listed)[f"sacre_coeur/{n}"], gt[n])
+        assert dr < 1.0 and dt < 0.02 * spread, (n, dr, dt / spread)
 
-    # --evaluate on the aligned poses: both within 5% of the spread and 2 degrees
+    # --evaluate against the full model's poses: both within 2% of the spread and 1 degree
     gt_path = tmp_path / "gt.txt"
-    aligned = tmp_path / "aligned.txt"
-    pose_eval.write_poses(aligned, estimates)
-    pose_eval.write_poses(
-        gt_path,
-        {
-            n: (
-                pose_eval.rotmat_to_quat(np.asarray(by_name[n].cam_from_world().rotation.matrix())),
-                np.asarray(by_name[n].cam_from_world().translation),
-            )
-            for n in QUERIES
-        },
-    )
-    assert localize_cli.main(["--output", str(aligned), "--evaluate", str(gt_path)]) == 0
-    res = json.loads((tmp_path / "aligned_eval.json").read_text())
-    assert res["localized"] == 2 and res["median_rotation_error_deg"] < 2.0
+    pose_eval.write_poses(gt_path, gt)
+    assert localize_cli.main(["--output", str(poses_path), "--evaluate", str(gt_path)]) == 0
+    res = json.loads((poses_path.parent / "poses_eval.json").read_text())
+    assert res["localized"] == 2 and res["median_rotation_error_deg"] < 1.0
 
 
 def test_unlocalizable_query_is_listed_not_guessed(

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+from conftest import PYCOLMAP_THREADS
 
 from megaloc_sfm.colmap import reconstruction
 from megaloc_sfm.colmap.pose_eval import (
@@ -36,7 +37,9 @@ def pose_of(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("mapper", ["incremental", "global"])
 def test_mapping_recovers_synthetic_scene(tmp_path: Path, mapper: str) -> None:
     gt = synthetic(tmp_path / "database.db", frames=8)
-    conf = merge_conf(reconstruction.default_conf, {"mapper": mapper, "num_threads": 2})
+    conf = merge_conf(
+        reconstruction.default_conf, {"mapper": mapper, "num_threads": int(PYCOLMAP_THREADS)}
+    )
     models = reconstruction.run_mapping(conf, tmp_path / "database.db", tmp_path, tmp_path / "w")
     assert len(models) >= 1
     counts = reconstruction.save_models(models, tmp_path / "sfm")
