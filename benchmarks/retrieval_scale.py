@@ -131,9 +131,13 @@ def agreement(a: Path, b: Path, n: int, tol: float = 1e-6) -> dict:
 
     ra, rb = _rows(a), _rows(b)
     differ = [q for q in ra if ra[q] != rb.get(q)]
-    res = {"identical": 1 - len(differ) / max(1, len(ra)), "queries_differing": len(differ)}
+    res = {
+        "identical": 1 - len(differ) / max(1, len(ra)),
+        "queries_differing": len(differ),
+        "tolerance": tol,
+    }
     if not differ:
-        return {**res, "within_rounding": 1.0, "max_deficit": 0.0}
+        return {**res, "within_rounding": 1.0, "max_deviation": 0.0, "max_deficit": 0.0}
     x = descriptors(n)  # the same seeded descriptors the file was written from
 
     def exact(q: str, partners: list[str]) -> torch.Tensor:
@@ -155,7 +159,6 @@ def agreement(a: Path, b: Path, n: int, tol: float = 1e-6) -> dict:
         "within_rounding": 1 - (len(differ) - within) / max(1, len(ra)),
         "max_deviation": max(deviations),
         "max_deficit": max(0.0, max(deficits)),
-        "tolerance": tol,
     }
 
 
@@ -226,7 +229,7 @@ def report(row: dict) -> None:
     ag = row["bf16_agreement"]
     print(
         f"  bf16 pairs identical to fp32 for {100 * ag['identical']:.3f}% of queries, equal up to "
-        f"the order of float32 ties (exact scores within {ag.get('tolerance', 0):g}) for "
+        f"the order of float32 ties (exact scores within {ag['tolerance']:g}) for "
         f"{100 * ag['within_rounding']:.3f}%; largest exact-score deficit {ag['max_deficit']:.2e}"
     )
 
@@ -259,7 +262,17 @@ def main() -> None:
             rows.append(bench(n, Path(tmp), args))
             report(rows[-1])
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+        import platform
+
+        meta = {
+            "date": time.strftime("%Y-%m-%d %H:%M"),
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "cpus": os.cpu_count(),
+            "machine": platform.processor() or platform.machine(),
+            "repeat": args.repeat,
+        }
+        args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

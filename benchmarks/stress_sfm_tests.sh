@@ -13,7 +13,7 @@ runs=0
 for t in $THREADS; do
   for r in $(seq "$REPEATS"); do
     runs=$((runs + 1))
-    if MEGALOC_TEST_THREADS="$t" python -m pytest -q -p no:cacheprovider $MODULES >"/tmp/stress_sfm_$t-$r.log" 2>&1; then
+    if MEGALOC_TEST_THREADS="$t" python -m pytest -q -rP -p no:cacheprovider $MODULES >"/tmp/stress_sfm_$t-$r.log" 2>&1; then
       echo "threads=$t run=$r: passed ($(tail -1 "/tmp/stress_sfm_$t-$r.log"))"
     else
       fails=$((fails + 1))

@@ -171,6 +171,24 @@ def test_camera_modes(data_dir: Path, tmp_path: Path, mode: str, cameras: int) -
         assert all(d.num_keypoints_for_image(im.image_id) > 50 for im in d.read_all_images())
 
 
+def test_image_ids_follow_the_names_whatever_the_threads(data_dir: Path, tmp_path: Path) -> None:
+    """pycolmap alone numbers images as its threads finish; the mapper breaks ties by id."""
+    import pycolmap
+
+    from megaloc_sfm.colmap import features
+    from megaloc_sfm.config import merge_conf
+
+    conf = merge_conf(features.default_conf, {"num_threads": 4, "max_image_size": 320})
+    lund = data_dir / "lund" / "images"
+    names = sorted(p.name for p in lund.iterdir())[:8]
+    for run in range(2):
+        db = features.extract_database(conf, lund, tmp_path / f"db{run}.db", names)
+        with pycolmap.Database.open(db) as d:
+            ids = {im.name: im.image_id for im in d.read_all_images()}
+            assert all(d.num_keypoints_for_image(i) > 20 for i in ids.values())
+        assert [ids[n] for n in names] == list(range(1, 9)), ids
+
+
 def test_single_camera_needs_one_size(small_images: Path, tmp_path: Path) -> None:
     from megaloc_sfm.colmap import features
     from megaloc_sfm.config import merge_conf

@@ -4,7 +4,8 @@ The models are built once per module (SIFT at the photos' full size, about
 1080 px, MegaLoc descriptors at 224 px with the fill-rule weights) and shared by
 the tests. At 800 px the 8-image reference was on a knife edge: COLMAP with
 several threads is not reproducible run to run, and one run in CI registered 3
-of 8 photos; at full size 20 runs with 1 to 16 threads registered all 8.
+of 8 photos. benchmarks/stress_sfm_tests.sh reruns this module with 1 to 8
+threads (MEGALOC_TEST_THREADS).
 """
 
 from __future__ import annotations
@@ -55,22 +56,42 @@ def full_run(tmp_path_factory: pytest.TempPathFactory, data_dir: Path, fill_rule
 
 
 @pytest.fixture(scope="module")
+def exhaustive10(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
+    """The 10-image model from exhaustive pairs: the poses the localized queries are held to.
+
+    (The MegaLoc-pairs model of ``full_run`` comes from fill-rule weights, whose pairs are
+    close to random: its weakly linked photos sit up to 25% of the spread away from where
+    the exhaustive models put them.)
+    """
+    out = tmp_path_factory.mktemp("sacre_coeur_exhaustive10")
+    argv = ["--images", str(data_dir / "sacre_coeur"), "--outputs", str(out)]
+    assert sfm_cli.main([*argv, "--retrieval", "exhaustive", *COMMON]) == 0
+    assert json.loads((out / "summary.json").read_text())["registered"] == 10
+    return out
+
+
+@pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
-    """An 8-image reference (exhaustive pairs: MegaLoc would pick all 7 others anyway)."""
+    """A reference mapped from 8 photos, exhaustive pairs (MegaLoc would pick all 7 others anyway).
+
+    The mapper is given the 8 names (``mapping.incremental.image_names``): the two queries never
+    enter the model, but their SIFT features are in its database, so its image ids and
+    keypoints are those of the 10-image run and pycolmap can align the two models through
+    reprojections (aligning on the 8 camera centres alone left the rotation up to 2 degrees off).
+    """
     out = tmp_path_factory.mktemp("sacre_coeur_ref")
     names = sorted(p.name for p in (data_dir / "sacre_coeur").glob("*.jpg"))
-    (out.parent / "ref8.txt").write_text("\n".join(n for n in names if n not in QUERIES) + "\n")
+    ref8 = "[" + ", ".join(n for n in names if n not in QUERIES) + "]"
     rc = sfm_cli.main(
         [
             "--images",
             str(data_dir / "sacre_coeur"),
             "--outputs",
             str(out),
-            "--image-list",
-            str(out.parent / "ref8.txt"),
             "--retrieval",
             "exhaustive",
             *COMMON,
+            f"mapping.incremental.image_names={ref8}",
             # with 8 photos, 32809961 has 15-30 inliers to the others: let it register
             "mapping.incremental.mapper.abs_pose_min_num_inliers=15",
             "mapping.incremental.mapper.abs_pose_min_inlier_ratio=0.1",
@@ -79,6 +100,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["registered"] == 8, f"the reference registered {s['registered']} of 8: {s}"
+    assert sorted(s["unregistered"]) == sorted(QUERIES)
     return out
 
 
@@ -166,8 +188,8 @@ def held_out(full_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
     Its points keep the positions the full model gave them, so the localized query poses can
     be compared with the full model's poses in the same frame, with no alignment: a check of
     retrieval + matching + 2D-3D + pose estimation alone, not of how repeatable SfM is.
-    (Two SfM runs of these photos, with and without the queries, differ by up to a few
-    degrees on the shared images, which would swamp the localization error.)
+    (Two SfM runs, with and without the queries, never agree exactly on the shared photos,
+    which adds to the localization error in the aligned comparison.)
     """
     _, full_out, _ = full_run
     out = tmp_path_factory.mktemp("sacre_coeur_held_out")
@@ -183,7 +205,7 @@ def held_out(full_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_localize_against_an_independent_reference(
-    reference: Path, data_dir: Path, fill_rule_weights: Path, tmp_path: Path
+    exhaustive10: Path, reference: Path, data_dir: Path, fill_rule_weights: Path, tmp_path: Path
 ) -> None:
     """The realistic case: an 8-image model built without the queries."""
     poses_path = tmp_path / "loc" / "poses.txt"
@@ -209,7 +231,34 @@ def test_localize_against_an_independent_reference(
     assert (reference / "global-feats-megaloc.h5").is_file() or (
         reference / "sfm" / "global-feats-megaloc.h5"
     ).is_file()  # cached next to the reference
-    assert len(pose_eval.read_poses(poses_path)) == 2
+
+    # against the 10-image model, after aligning the two models with pycolmap
+    full = reconstruction.read_model(exhaustive10 / "sfm")
+    ref_names = reconstruction.registered_names(ref_model)
+    assert not set(ref_names) & set(QUERIES)
+    full_centres = reconstruction.camera_centers(full)
+    spread = _spread(np.stack([full_centres[n] for n in ref_names]))
+    # same ids for the same names (else pycolmap's alignment aborts the process)
+    full_ids = {im.name: im.image_id for im in full.images.values()}
+    assert all(full_ids[im.name] == i for i, im in ref_model.images.items())
+    sim = pycolmap.align_reconstructions_via_reprojections(ref_model, full, 0.3, 8.0)
+    how = "reprojections"
+    if sim is None:  # too few images agree to 8 px: the camera centres alone
+        sim = pycolmap.align_reconstructions_via_proj_centers(ref_model, full, 0.05 * spread)
+        how = "camera centres"
+    assert sim is not None
+    print(f"models aligned through {how}")
+    R, t = np.asarray(sim.rotation.matrix()), np.asarray(sim.translation)
+    gt = _gt_poses(full)
+    for n, p in pose_eval.read_poses(poses_path).items():
+        dt, dr = pose_eval.pose_error(pose_eval.transform_pose(p, sim.scale, R, t), gt[n])
+        print(f"{n}: centre error {dt / spread:.2%} of the spread, rotation error {dr:.2f} deg")
+        # Not the 2 deg / 5% that localization alone achieves (see the next test): two SfM runs
+        # of these photos, with and without the queries, themselves differ by up to 2.6 deg and
+        # 9% of the spread here (COLMAP varies run to run with several threads), so this bound
+        # catches a wrong pose, not the last degree.
+        assert dr < 5.0, (n, dr)
+        assert dt < 0.15 * spread, (n, dt, spread)
 
 
 def _gt_poses(full: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:

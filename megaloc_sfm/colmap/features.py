@@ -47,6 +47,10 @@ def extract_database(
     Images already in the database keep their features (pycolmap skips them),
     so the caller deletes a stale database first. Cameras follow
     ``conf["camera_mode"]``: ``single`` shares one set of intrinsics.
+
+    The images are registered in name order before any SIFT runs, so image ids
+    follow ``names`` whatever the thread count (pycolmap's extraction alone numbers
+    them in the order its threads finish, and COLMAP's mapper breaks ties by id).
     """
     opts = extraction_options(conf["max_image_size"], conf["num_threads"], conf["extraction"])
     reader = reader_options(conf["camera_model"], conf["reader"])
@@ -58,11 +62,15 @@ def extract_database(
         conf["max_image_size"],
         conf["camera_mode"],
     )
+    mode = camera_mode(conf["camera_mode"])
+    with pycolmap.Database.open(database):
+        pass  # creates the file and its tables if missing
+    pycolmap.import_images(database, image_dir, mode, image_names=list(names), options=reader)
     pycolmap.extract_features(
         database,
         image_dir,
         image_names=list(names),
-        camera_mode=camera_mode(conf["camera_mode"]),
+        camera_mode=mode,
         reader_options=reader,
         extraction_options=opts,
         device=device(conf["device"]),
