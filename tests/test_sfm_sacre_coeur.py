@@ -59,13 +59,16 @@ def full_run(tmp_path_factory: pytest.TempPathFactory, data_dir: Path, fill_rule
 def exhaustive10(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
     """The 10-image model from exhaustive pairs: the poses the localized queries are held to.
 
-    (The MegaLoc-pairs model of ``full_run`` comes from fill-rule weights, whose pairs are
-    close to random: its weakly linked photos sit up to 25% of the spread away from where
-    the exhaustive models put them.)
+    Global mapping (rotation averaging + global positioning) here and for the reference:
+    incremental models of these photos differ from run to run (COLMAP with several threads)
+    and between 8 and 10 photos by 0.2-1.6 deg on the shared photos, up to 3.5 deg and 25% of
+    the spread on the two weakly linked ones; with global models, runs with 2 and 8 threads
+    put the localized queries within 0.01% of the spread of each other.
+    (``full_run`` keeps the default incremental mapper.)
     """
     out = tmp_path_factory.mktemp("sacre_coeur_exhaustive10")
     argv = ["--images", str(data_dir / "sacre_coeur"), "--outputs", str(out)]
-    assert sfm_cli.main([*argv, "--retrieval", "exhaustive", *COMMON]) == 0
+    assert sfm_cli.main([*argv, "--retrieval", "exhaustive", "--mapper", "global", *COMMON]) == 0
     assert json.loads((out / "summary.json").read_text())["registered"] == 10
     return out
 
@@ -74,7 +77,7 @@ def exhaustive10(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Pa
 def reference(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
     """A reference mapped from 8 photos, exhaustive pairs (MegaLoc would pick all 7 others anyway).
 
-    The mapper is given the 8 names (``mapping.incremental.image_names``): the two queries never
+    The global mapper is given the 8 names (``mapping.global.image_names``): the two queries never
     enter the model, but their SIFT features are in its database, so its image ids and
     keypoints are those of the 10-image run and pycolmap can align the two models through
     reprojections (aligning on the 8 camera centres alone left the rotation up to 2 degrees off).
@@ -90,11 +93,10 @@ def reference(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
             str(out),
             "--retrieval",
             "exhaustive",
+            "--mapper",
+            "global",
             *COMMON,
-            f"mapping.incremental.image_names={ref8}",
-            # with 8 photos, 32809961 has 15-30 inliers to the others: let it register
-            "mapping.incremental.mapper.abs_pose_min_num_inliers=15",
-            "mapping.incremental.mapper.abs_pose_min_inlier_ratio=0.1",
+            f"mapping.global.image_names={ref8}",
         ]
     )
     assert rc == 0
@@ -253,12 +255,8 @@ def test_localize_against_an_independent_reference(
     for n, p in pose_eval.read_poses(poses_path).items():
         dt, dr = pose_eval.pose_error(pose_eval.transform_pose(p, sim.scale, R, t), gt[n])
         print(f"{n}: centre error {dt / spread:.2%} of the spread, rotation error {dr:.2f} deg")
-        # Not the 2 deg / 5% that localization alone achieves (see the next test): two SfM runs
-        # of these photos, with and without the queries, themselves differ by up to 2.6 deg and
-        # 9% of the spread here (COLMAP varies run to run with several threads), so this bound
-        # catches a wrong pose, not the last degree.
-        assert dr < 5.0, (n, dr)
-        assert dt < 0.15 * spread, (n, dt, spread)
+        assert dr < 2.0, (n, dr)
+        assert dt < 0.05 * spread, (n, dt, spread)
 
 
 def _gt_poses(full: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:
