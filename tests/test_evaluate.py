@@ -11,14 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from megaloc_sfm.evaluate import (
-    EvaluationError,
-    evaluate,
-    first_positive_rank,
-    format_recall_table,
-    recall_at_n,
-    split_recall_ns,
-)
+from megaloc_sfm.evaluate import evaluate
 from megaloc_sfm.ground_truth import (
     GroundTruthError,
     latlon_to_local,
@@ -28,6 +21,13 @@ from megaloc_sfm.ground_truth import (
     positives_within,
     read_ground_truth_file,
     utm_zone,
+)
+from megaloc_sfm.recall import (
+    EvaluationError,
+    first_positive_rank,
+    format_recall_table,
+    recall_at_n,
+    split_recall_ns,
 )
 
 PRESET = "megaloc-max168"  # corridor (160x120) and Lund (-> 168x126) stay small: fast on a CPU

@@ -41,6 +41,7 @@ def retrieval_and_pairs(weights: Path, tmp: Path, tag: str) -> None:
     from megaloc_sfm import evaluate, viz
     from megaloc_sfm.io.h5 import read_descriptors
     from megaloc_sfm.io.pairs import write_pairs
+    from megaloc_sfm.recall import format_recall_table
     from megaloc_sfm.retrieval import topk
 
     names = sorted(p.name for p in LUND.glob("*.jpg"))
@@ -57,7 +58,7 @@ def retrieval_and_pairs(weights: Path, tmp: Path, tag: str) -> None:
     result = evaluate.evaluate(
         conf, db_dir, q_dir, cache_dir=tmp / "cache", weights=weights, predictions_dir=tmp / "pred"
     )
-    print(evaluate.format_recall_table(result))
+    print(format_recall_table(result))
     rows = sorted((tmp / "pred").glob("*.png"))
     _stack(rows, OUT / f"retrieval_rows_lund_{tag}.png")
     # pairs among all 29 photos: top-5 by descriptor similarity, as megaloc-pairs does

@@ -69,8 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _body(args: argparse.Namespace) -> int:
-    from ..evaluate import EvaluationError, evaluate, format_recall_table
+    from ..evaluate import evaluate
     from ..evaluate import main as eval_main
+    from ..recall import EvaluationError, format_recall_table
 
     base = args.output.parent if args.output is not None else Path(".")
     overrides = {}

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import UserError
-from ..evaluate import recall_at_n
+from ..recall import recall_at_n
 from .augment import resize_square
 
 default_conf: dict[str, Any] = {
