@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import h5py
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,3 +38,16 @@ def fill_rule_model(fill_rule_weights: Path):
 
     model, _ = load_megaloc(fill_rule_weights, device="cpu")
     return model
+
+
+def hloc_names(path: Path) -> list[str]:
+    """hloc's list_h5_names: every dataset's parent group, via visititems."""
+    names = []
+    with h5py.File(str(path), "r", libver="latest") as fd:
+
+        def visit(_: str, obj: object) -> None:
+            if isinstance(obj, h5py.Dataset):
+                names.append(obj.parent.name.strip("/"))
+
+        fd.visititems(visit)
+    return sorted(set(names))

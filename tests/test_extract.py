@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import hloc_names
 from PIL import Image
 
 from megaloc_sfm.cli.extract import main as cli_main
@@ -36,19 +37,6 @@ SOURCES = {
     "sacre2.jpg": "sacre_coeur/03903474_1471484089.jpg",  # 1080x695
     "b/c/corridor.jpg": "corridor/query/0000000.jpg",  # 160x120: not enlarged
 }
-
-
-def hloc_names(path: Path) -> list[str]:
-    """hloc's list_h5_names: every dataset's parent group, via visititems."""
-    names = []
-    with h5py.File(str(path), "r", libver="latest") as fd:
-
-        def visit(_: str, obj: object) -> None:
-            if isinstance(obj, h5py.Dataset):
-                names.append(obj.parent.name.strip("/"))
-
-        fd.visititems(visit)
-    return sorted(set(names))
 
 
 def hloc_descriptors(path: Path, names: list[str]) -> np.ndarray:
@@ -294,140 +282,6 @@ def test_precision(tmp_path: Path, images: Path, reference: Path, fill_rule_mode
     assert read_attrs(out)["precision"] == "bf16"
 
 
-# --- the crash-safe writer, killed for real at random moments (no model: fast) ----------------
-
-WRITER_SCRIPT = """
-import sys, numpy as np
-from pathlib import Path
-from megaloc_sfm.extract_io import DescriptorWriter
-
-DIM = 2048
-out, n = Path(sys.argv[1]), int(sys.argv[2])
-names = [f"d{i // 10}/img{i:03d}.jpg" for i in range(n)]
-writer = DescriptorWriter(out, {"model": "megaloc", "preprocessing": "{}"}, fold_every=3)
-done = writer.open()
-print("opened", flush=True)
-todo = [x for x in names if x not in done]
-for s in range(0, len(todo), 2):
-    batch = todo[s : s + 2]
-    desc = np.stack([np.random.default_rng(names.index(x)).standard_normal(DIM) for x in batch])
-    writer.add(batch, desc.astype(np.float32), np.array([[names.index(x), 1] for x in batch]))
-writer.close()
-print("finished")
-"""
-
-
-def _expected(name: str) -> np.ndarray:
-    i = int(name.rsplit("img", 1)[1][:3])
-    return np.random.default_rng(i).standard_normal(2048).astype(np.float32)
-
-
-def _check_consistent(out: Path) -> list[str]:
-    if not out.exists():
-        return []
-    names, desc = read_descriptors(out)  # a readable file, whole descriptors only
-    for n, d in zip(names, desc, strict=True):
-        np.testing.assert_array_equal(d, _expected(n))
-    return names
-
-
-def test_writer_survives_sigkill_at_random_moments(tmp_path: Path) -> None:
-    script = tmp_path / "writer.py"
-    script.write_text(WRITER_SCRIPT)
-    out, n = tmp_path / "w.h5", 400
-    rng = np.random.default_rng(0)
-    kills = 0
-    for _ in range(6):
-        proc = subprocess.Popen(
-            [sys.executable, str(script), str(out), str(n)],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        assert proc.stdout.readline().startswith("opened")
-        time.sleep(float(rng.uniform(0.0, 0.3)))
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGKILL)
-            kills += 1
-        proc.wait()
-        _check_consistent(out)
-    assert kills >= 3  # most runs were interrupted
-    done = subprocess.run(
-        [sys.executable, str(script), str(out), str(n)], cwd=ROOT, capture_output=True, text=True
-    )
-    assert done.returncode == 0 and "finished" in done.stdout, done.stderr
-    names = _check_consistent(out)
-    assert len(names) == n and not journal_dir(out).exists()
-    with h5py.File(out, "r") as fd:
-        assert fd["d3/img031.jpg/image_size"][()].tolist() == [31, 1]
-
-
-def test_writer_interrupted_inside_a_fold(tmp_path: Path, monkeypatch) -> None:
-    from megaloc_sfm import extract_io
-    from megaloc_sfm.extract_io import DescriptorWriter
-
-    out = tmp_path / "w.h5"
-    attrs = {"model": "megaloc", "preprocessing": "{}"}
-    w = DescriptorWriter(out, attrs, fold_every=10**6)
-    assert w.open() == set()
-    names = [f"d0/img{i:03d}.jpg" for i in range(4)]
-    w.add(names[:2], np.stack([_expected(x) for x in names[:2]]), np.zeros((2, 2)))
-    w.fold()
-    w.add(names[2:], np.stack([_expected(x) for x in names[2:]]), np.zeros((2, 2)))
-    real_replace = os.replace
-
-    def dying_replace(src, dst):  # the process "dies" just before the rename of the fold
-        if str(src).endswith("fold.h5.tmp"):
-            raise KeyboardInterrupt
-        real_replace(src, dst)
-
-    monkeypatch.setattr(extract_io.os, "replace", dying_replace)
-    with pytest.raises(KeyboardInterrupt):
-        w.fold()
-    w._release_lock()
-    monkeypatch.setattr(extract_io.os, "replace", real_replace)
-    assert _check_consistent(out) == names[:2]  # the old file, intact
-    assert (journal_dir(out) / "fold.h5.tmp").exists()
-    # also: a torn journal temp file, and journals left after a fold that was renamed
-    (journal_dir(out) / "batch-00000099.npz.tmp").write_bytes(b"torn")
-    kept = {p.name: p.read_bytes() for p in journal_dir(out).glob("batch-*.npz")}
-    w2 = DescriptorWriter(out, attrs)
-    assert w2.open() == set(names)
-    for name, data in kept.items():  # journals already folded, as after a kill before unlink
-        (journal_dir(out) / name).write_bytes(data)
-    w2.close()
-    w3 = DescriptorWriter(out, attrs)
-    assert w3.open() == set(names)
-    w3.close()
-    assert _check_consistent(out) == names and not journal_dir(out).exists()
-
-
-def test_second_writer_is_refused(tmp_path: Path) -> None:
-    from megaloc_sfm.extract_io import DescriptorWriter, FileBusyError
-
-    out = tmp_path / "w.h5"
-    w = DescriptorWriter(out, {"model": "megaloc"})
-    w.open()
-    with pytest.raises(FileBusyError, match="another process"):
-        DescriptorWriter(out, {"model": "megaloc"}).open()
-    w.close()
-    assert journal_dir(out).exists() is False
-
-
-def test_writer_refuses_a_file_that_is_not_hdf5(tmp_path: Path) -> None:
-    from megaloc_sfm.extract_io import DescriptorWriter
-    from megaloc_sfm.io.h5 import DescriptorFileError
-
-    out = tmp_path / "notes.h5"
-    out.write_text("my notes\n")
-    with pytest.raises(DescriptorFileError, match=r"not a readable HDF5 file \(.+\)\. Delete it"):
-        DescriptorWriter(out, {"model": "megaloc"}).open()
-    assert out.read_text() == "my notes\n" and not journal_dir(out).exists()
-
-
-# --- QA findings -----------------------------------------------------------------------------
-
-
 def _fingerprint(path: Path) -> list[int]:
     st = path.stat()
     return [st.st_size, st.st_mtime_ns]
@@ -475,27 +329,6 @@ def test_changed_image_is_extracted_again(
     shutil.copy(data_dir / "corridor/ref/0000051.jpg", d / "02.jpg")
     last = run(conf, d, out, model=fill_rule_model, weights_info=info)
     assert last.extracted == [] and sorted(last.skipped) == ["01.jpg", "02.jpg"]
-
-
-def test_writer_replaces_a_name_on_fold(tmp_path: Path) -> None:
-    from megaloc_sfm.extract_io import DescriptorWriter
-
-    out = tmp_path / "w.h5"
-    attrs = {"model": "megaloc", "preprocessing": "{}"}
-    w = DescriptorWriter(out, attrs)
-    w.open()
-    w.add(["a/x.jpg", "y.jpg"], np.ones((2, 4), np.float32), np.ones((2, 2)), np.ones((2, 2)))
-    w.close()
-    w = DescriptorWriter(out, attrs)
-    assert w.open() == {"a/x.jpg", "y.jpg"}
-    w.add(["a/x.jpg"], np.full((1, 4), 2, np.float32), [[5, 6]], np.array([[7, 8]]))
-    w.close()
-    names, desc = read_descriptors(out)
-    assert names == hloc_names(out) == ["a/x.jpg", "y.jpg"]
-    np.testing.assert_array_equal(desc, [[2, 2, 2, 2], [1, 1, 1, 1]])
-    with h5py.File(out, "r") as fd:
-        assert fd["a/x.jpg/image_size"][()].tolist() == [5, 6]
-        assert dict(fd["a/x.jpg"].attrs) == {"source_size": 7, "source_mtime_ns": 8}
 
 
 def test_output_folder_refused(tmp_path: Path, data_dir: Path, capsys) -> None:
