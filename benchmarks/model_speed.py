@@ -29,6 +29,7 @@ PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 def measure(device: str, fused: bool, precision: str, batch: int, size: int, iters: int) -> dict:
     """Run one configuration in this process; return images/s, peak memory and descriptors."""
+    from megaloc_sfm.extract_env import autocast_for
     from megaloc_sfm.models.megaloc import MegaLoc
     from megaloc_sfm.testing import fill_rule_state_dict
 
@@ -40,10 +41,10 @@ def measure(device: str, fused: bool, precision: str, batch: int, size: int, ite
     model = model.to(device).eval()
     del sd
     x = torch.randn(batch, 3, size, size, generator=torch.Generator().manual_seed(1)).to(device)
-    dtype = PRECISIONS[precision]
 
     def step() -> torch.Tensor:
-        with torch.inference_mode(), torch.autocast(device, dtype=dtype, enabled=dtype is not None):
+        # as megaloc-extract runs it: autocast, or float32 with TF32 kept off on CUDA
+        with torch.inference_mode(), autocast_for(precision, torch.device(device)):
             out = model(x).float()
         if device == "cuda":
             torch.cuda.synchronize()

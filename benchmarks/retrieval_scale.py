@@ -59,28 +59,41 @@ def write_h5(path: Path, n: int) -> float:
     return time.perf_counter() - t
 
 
-def child(kind: str, n: int, h5: str, out: str, extra: list[str]) -> dict:
+def child(kind: str, n: int, h5: str, out: str, extra: list[str], device: str = "cpu") -> dict:
     import torch
 
+    from megaloc_sfm.devices import exact_fp32
     from megaloc_sfm.retrieval import block_sizes
 
+    dev = torch.device(device)
+
+    def sync() -> None:
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+
     res: dict = {}
-    if kind == "product":
-        x = descriptors(n)
+    if kind == "product":  # the floor: float32 products of the descriptors already on the device
+        x = descriptors(n).to(dev)
         qb, db = block_sizes(n, n, 512)
-        buf = torch.empty(qb * db)
+        buf = torch.empty(qb * db, device=dev)
+        sync()
         t = time.perf_counter()
-        for q0 in range(0, n, qb):
-            for d0 in range(0, n, db):
-                a, b = x[q0 : q0 + qb], x[d0 : d0 + db]
-                torch.mm(a, b.T, out=buf[: len(a) * len(b)].view(len(a), len(b)))
+        with exact_fp32():
+            for q0 in range(0, n, qb):
+                for d0 in range(0, n, db):
+                    a, b = x[q0 : q0 + qb], x[d0 : d0 + db]
+                    torch.mm(a, b.T, out=buf[: len(a) * len(b)].view(len(a), len(b)))
+            sync()
         res["s"] = time.perf_counter() - t
     elif kind == "direct":
-        x = descriptors(n)
+        x = descriptors(n).to(dev)
+        sync()
         t = time.perf_counter()
-        S = x @ x.T
-        S.fill_diagonal_(-float("inf"))
-        torch.topk(S, K, dim=1)
+        with exact_fp32():
+            S = x @ x.T
+            S.fill_diagonal_(-float("inf"))
+            torch.topk(S, K, dim=1)
+            sync()
         res["s"] = time.perf_counter() - t
     elif kind == "read":
         from megaloc_sfm.io.h5 import list_names, read_descriptors
@@ -93,14 +106,20 @@ def child(kind: str, n: int, h5: str, out: str, extra: list[str]) -> dict:
 
         t = time.perf_counter()
         argv = ["--descriptors", h5, "--num", str(K), "--output", out, "--overwrite", *extra]
+        argv += ["--device", device]
         res["rc"] = main(argv)
         res["s"] = time.perf_counter() - t
     res["peak_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    if dev.type == "cuda":
+        res["gpu_peak_gb"] = torch.cuda.max_memory_allocated(dev) / 2**30
     return res
 
 
-def spawn(kind: str, n: int, h5: Path, out: Path, extra: list[str] = ()) -> dict:
+def spawn(
+    kind: str, n: int, h5: Path, out: Path, extra: list[str] = (), device: str = "cpu"
+) -> dict:
     cmd = [sys.executable, __file__, "--child", kind, "--n", str(n), "--h5", str(h5)]
+    cmd += ["--device", device]
     cmd += ["--out", str(out), "--", *extra]
     proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ})
     if proc.returncode:
@@ -189,7 +208,7 @@ def bench(n: int, work: Path, args: argparse.Namespace) -> dict:
     # says more about the neighbours than about the code
     for _ in range(args.repeat):
         for key, (kind, out, extra) in runs.items():
-            r = spawn(kind, n, h5, out, extra)
+            r = spawn(kind, n, h5, out, extra, args.device)
             if key not in row or r["s"] < row[key]["s"]:
                 row[key] = r
     row["bf16_agreement"] = agreement(fp32, bf16, n)
@@ -197,7 +216,7 @@ def bench(n: int, work: Path, args: argparse.Namespace) -> dict:
         for name, fac in (("faiss-flat", "Flat"), ("faiss-ivfpq", args.faiss_factory)):
             out = work / f"{name}_{n}.txt"
             extra = ["--index", "faiss", "--faiss-factory", fac, "--nprobe", str(args.nprobe)]
-            row[name] = spawn("pairs", n, h5, out, extra)
+            row[name] = spawn("pairs", n, h5, out, extra, "cpu")
             row[name]["recall"] = recall(fp32, out)
     h5.unlink()
     return row
@@ -222,6 +241,8 @@ def report(row: dict) -> None:
         if key in row:
             r = row[key]
             extra = f", recall {r['recall']:.4f}" if "recall" in r else ""
+            if "gpu_peak_gb" in r:
+                extra += f", GPU peak {r['gpu_peak_gb']:.2f} GB"
             print(
                 f"  {key:12s} {r['s']:8.2f} s  = {r['s'] / floor:5.2f} x product   "
                 f"peak RSS {r['peak_gb']:.2f} GB = {r['peak_gb'] / limit:.2f} x target{extra}"
@@ -243,6 +264,9 @@ def main() -> None:
     p.add_argument("--faiss-factory", default="IVF1024,PQ64")
     p.add_argument("--nprobe", type=int, default=32)
     p.add_argument("--workdir", type=Path, default=None)
+    p.add_argument(
+        "--device", default="cpu", help="where the product, direct and pairs runs compute (cuda)"
+    )
     p.add_argument("--json", type=Path, help="also write the results here")
     p.add_argument("--child", help=argparse.SUPPRESS)
     p.add_argument("--n", type=int, help=argparse.SUPPRESS)
@@ -251,7 +275,7 @@ def main() -> None:
     p.add_argument("extra", nargs="*", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
-        print(json.dumps(child(args.child, args.n, args.h5, args.out, args.extra)))
+        print(json.dumps(child(args.child, args.n, args.h5, args.out, args.extra, args.device)))
         return
     import torch
 
@@ -270,6 +294,8 @@ def main() -> None:
             "threads": torch.get_num_threads(),
             "cpus": os.cpu_count(),
             "machine": platform.processor() or platform.machine(),
+            "device": args.device,
+            "gpu": torch.cuda.get_device_name() if args.device.startswith("cuda") else None,
             "repeat": args.repeat,
         }
         args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

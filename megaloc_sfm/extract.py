@@ -234,6 +234,7 @@ def _extract(
     ``fingerprints``: name -> ``(size, mtime_ns)`` of its file, recorded with the descriptor.
     """
     workers = min(int(conf["num_workers"]), len(todo))
+    logger.info("Describing %d image(s) on %s (%s)", len(todo), device, conf["precision"])
     loader = DataLoader(
         ImageDataset(image_dir, todo, conf),
         batch_size=None,  # one image per item; batches are formed by size below

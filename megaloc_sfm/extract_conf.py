@@ -18,12 +18,12 @@ import torch
 import torch.nn.functional as F
 
 from .config import ConfigError, merge_conf
+from .devices import check_device_name
 from .extract_env import PRECISIONS
 from .models.megaloc import IMAGENET_MEAN, IMAGENET_STD, PATCH
 
 MIN_PATCHES = 65  # SALAD's minimum (the model raises ValueError below it)
 MIN_SIDE = 9 * PATCH  # 126: the smallest square side (9x9 = 81 patches) and long side accepted
-_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 
 default_conf: dict[str, Any] = {
     "output": "global-feats-megaloc",
@@ -112,11 +112,7 @@ def validate(conf: Mapping[str, Any]) -> None:
                 f"preprocessing.{key}={v!r} ({where[key].format(v=v)}) is not usable: MegaLoc "
                 f"needs an integer of at least {MIN_SIDE} (9 patches of {PATCH} pixels)"
             )
-    dev = conf.get("device", "auto")
-    if not isinstance(dev, str) or not _DEVICE.fullmatch(dev):
-        raise ConfigError(
-            f"--device {dev!r} (conf 'device') is not a device: use auto, cpu, cuda or cuda:N"
-        )
+    check_device_name(conf.get("device", "auto"))
     if p["interpolation"] not in ("bilinear", "bicubic", "area", "nearest"):
         raise ConfigError(f"preprocessing.interpolation '{p['interpolation']}' is not supported")
     if conf["precision"] not in PRECISIONS:

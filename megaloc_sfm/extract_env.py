@@ -11,6 +11,8 @@ from typing import Any
 
 import torch
 
+from .devices import exact_fp32
+from .devices import pick_device as pick_device  # re-exported: extract.pick_device
 from .errors import UserError
 from .models.megaloc import DESCRIPTOR_DIM
 
@@ -34,32 +36,10 @@ def shard_from_env() -> tuple[int, int, int]:
     return rank, world, local
 
 
-def pick_device(name: str, local_rank: int = 0) -> torch.device:
-    """``auto`` -> ``cuda:LOCAL_RANK`` when CUDA is there, else the CPU."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        name = f"cuda:{local_rank % max(1, torch.cuda.device_count())}"
-    try:
-        dev = torch.device(name)
-    except (RuntimeError, TypeError) as err:
-        raise ExtractError(
-            f"--device {name!r} is not a device: use auto, cpu, cuda or cuda:N"
-        ) from err
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ExtractError("--device cuda was asked for but CUDA is not available; use cpu")
-    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise ExtractError(
-            f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s) "
-            f"(cuda:0 to cuda:{torch.cuda.device_count() - 1})"
-        )
-    return dev
-
-
 def autocast_for(precision: str, device: torch.device):
     """The autocast context for ``precision`` on ``device`` (ExtractError if unsupported)."""
     if precision == "fp32":
-        return contextlib.nullcontext()
+        return exact_fp32() if device.type == "cuda" else contextlib.nullcontext()
     dtype = torch.bfloat16 if precision == "bf16" else torch.float16
     if device.type == "cpu" and precision == "fp16":
         raise ExtractError("--precision fp16 needs a CUDA device; on the CPU use bf16 or fp32")

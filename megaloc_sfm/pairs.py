@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from .config import ConfigError, merge_conf
+from .devices import check_device_name, pick_device
 from .errors import UserError
 from .io.h5 import list_names, read_descriptors
 from .io.pairs import check_pair_names, read_image_list, write_pairs
@@ -68,6 +69,7 @@ def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
         raise ConfigError(f"conf.index must be 'torch' or 'faiss', not {out['index']!r}")
     if out["precision"] not in ("fp32", "bf16"):
         raise ConfigError(f"conf.precision must be 'fp32' or 'bf16', not {out['precision']!r}")
+    check_device_name(out["device"])
     if int(out["num"]) < 0 or int(out["sequential"]) < 0:
         raise ConfigError("conf.num and conf.sequential must be >= 0")
     if int(out["num"]) == 0 and int(out["sequential"]) == 0:
@@ -190,6 +192,8 @@ def retrieve(
     database when ``db_descriptors`` is None), e.g. to the images of a folder.
     """
     conf = get_conf(conf)
+    # a device this machine lacks is refused before any file is read
+    device = pick_device(conf["device"]) if conf["index"] == "torch" else None
     qfiles = _paths(descriptors)
     dfiles = qfiles if db_descriptors is None else _paths(db_descriptors)
     qwhere = ", ".join(map(str, qfiles))
@@ -265,7 +269,6 @@ def retrieve(
             factory=conf["faiss_factory"], nprobe=int(conf["nprobe"]), progress=progress,
         )  # fmt: skip
     else:
-        device = None if conf["device"] == "auto" else conf["device"]
         stats = TopkStats()
         scores, idx = topk(
             q_t, d_t, num, exclude=exclude, min_score=min_score,

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import torch
 from tqdm import tqdm
 
+from .devices import exact_fp32
+
 logger = logging.getLogger(__name__)
 
 BF16_ABS_TOL = 1e-3
@@ -224,6 +226,37 @@ def _certified(
     return ok
 
 
+def _place(
+    db: torch.Tensor, dev: torch.device, bf16: bool, memory_budget_mb: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The database as scanned (bfloat16 or float32) and as re-ranked (float32), and where.
+
+    On a GPU each copy moves there when it fits in the free memory beside the
+    score blocks; one that does not stays in host memory and is streamed to
+    the GPU block by block (slower, but any database size works).
+    """
+    scan_dtype = torch.bfloat16 if bf16 else torch.float32
+    if dev.type == "cpu":
+        return db.to(scan_dtype), db.float()
+    free = torch.cuda.mem_get_info(dev)[0] if dev.type == "cuda" else float("inf")
+    room = 0.9 * free - 4 * memory_budget_mb * 2**20
+    scan_bytes = db.numel() * (2 if bf16 else 4)
+    f32_bytes = db.numel() * 4 if bf16 else 0
+    if scan_bytes > room:
+        logger.info(
+            "the %.1f GB database does not fit in %s's free memory: streamed from host memory",
+            scan_bytes / 1e9, dev,
+        )  # fmt: skip
+        return db.to(scan_dtype), db.float()
+    scan = db.to(dev, dtype=scan_dtype)
+    if not bf16:
+        return scan, scan
+    if scan_bytes + f32_bytes > room:
+        logger.info("float32 copy for re-ranking kept in host memory (the GPU holds the bf16 one)")
+        return scan, db.float()
+    return scan, db.to(dev, dtype=torch.float32)
+
+
 def topk(
     query: torch.Tensor,
     db: torch.Tensor,
@@ -275,37 +308,33 @@ def topk(
     kc = min(Nd, k + (max(k, 16) if margin is None else int(margin))) if bf16 else k
     qb, dbb = block_sizes(Nq, Nd, memory_budget_mb)
     stats.query_block, stats.db_block = qb, dbb
-    db_dev = db
-    if dev.type != "cpu":
-        db_dev = db.to(dev, dtype=torch.bfloat16 if bf16 else torch.float32)
-        db_f32 = db.to(dev, dtype=torch.float32) if bf16 else db_dev
-    else:
-        db_f32 = db.float()
-        if bf16:
-            db_dev = db.to(torch.bfloat16)
+    db_dev, db_f32 = _place(db, dev, bf16, memory_budget_mb)
     dtype = torch.bfloat16 if bf16 else torch.float32
     blocks = range(0, Nq, qb)
-    for q0 in tqdm(blocks, desc="top-k", unit="block", disable=not progress):
-        q = query[q0 : q0 + qb].to(dev, dtype=torch.float32)
-        ex = exclude[q0 : q0 + qb].to(dev) if exclude is not None else None
-        if not bf16:
-            v, i = _scan(q, db_dev, k, ex, min_score, dbb, dtype, dev)
-        else:
-            cv, ci = _scan(q, db_dev, kc, ex, None, dbb, dtype, dev)
-            ci = ci.masked_fill(torch.isinf(cv), -1)
-            v, i = _rerank(q, db_f32, ci, k)
-            if min_score is not None:
-                low = v < min_score
-                v, i = v.masked_fill(low, -math.inf), i.masked_fill(low, -1)
-            left_out = cv[:, -1] if kc < Nd else torch.full_like(cv[:, -1], -math.inf)
-            bad = (~_certified(v[:, -1], left_out, min_score)).nonzero().flatten()
-            if bad.numel():
-                stats.recomputed += int(bad.numel())
-                exb = ex[bad] if ex is not None else None
-                v[bad], i[bad] = _scan(q[bad], db_f32, k, exb, min_score, dbb, torch.float32, dev)
-        i = i.masked_fill(torch.isinf(v), -1)
-        out_v[q0 : q0 + qb] = v.cpu()
-        out_i[q0 : q0 + qb] = i.cpu()
-        stats.blocks += 1
+    with exact_fp32():  # float32 products stay float32 (no TF32) whatever the caller set
+        for q0 in tqdm(blocks, desc="top-k", unit="block", disable=not progress):
+            q = query[q0 : q0 + qb].to(dev, dtype=torch.float32)
+            ex = exclude[q0 : q0 + qb].to(dev) if exclude is not None else None
+            if not bf16:
+                v, i = _scan(q, db_dev, k, ex, min_score, dbb, dtype, dev)
+            else:
+                cv, ci = _scan(q, db_dev, kc, ex, None, dbb, dtype, dev)
+                ci = ci.masked_fill(torch.isinf(cv), -1)
+                v, i = _rerank(q, db_f32, ci, k)
+                if min_score is not None:
+                    low = v < min_score
+                    v, i = v.masked_fill(low, -math.inf), i.masked_fill(low, -1)
+                left_out = cv[:, -1] if kc < Nd else torch.full_like(cv[:, -1], -math.inf)
+                bad = (~_certified(v[:, -1], left_out, min_score)).nonzero().flatten()
+                if bad.numel():
+                    stats.recomputed += int(bad.numel())
+                    exb = ex[bad] if ex is not None else None
+                    v[bad], i[bad] = _scan(
+                        q[bad], db_f32, k, exb, min_score, dbb, torch.float32, dev
+                    )
+            i = i.masked_fill(torch.isinf(v), -1)
+            out_v[q0 : q0 + qb] = v.cpu()
+            out_i[q0 : q0 + qb] = i.cpu()
+            stats.blocks += 1
     logger.debug("top-%d: %s", k, stats)
     return out_v, out_i

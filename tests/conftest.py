@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import h5py
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,3 +52,20 @@ def hloc_names(path: Path) -> list[str]:
 
         fd.visititems(visit)
     return sorted(set(names))
+
+
+def write_h5(path: Path, descs: dict[str, np.ndarray], half: bool = False) -> Path:
+    """Descriptors in hloc's layout: one (nested) group per name, ``global_descriptor`` inside."""
+    with h5py.File(path, "a") as f:
+        for name, vec in descs.items():
+            grp = f.require_group(name)
+            grp.create_dataset(
+                "global_descriptor", data=vec.astype(np.float16 if half else np.float32)
+            )
+            grp.create_dataset("image_size", data=np.array([640, 480]))
+    return path
+
+
+def unit(n: int, dim: int = 32, seed: int = 0) -> np.ndarray:
+    x = np.random.default_rng(seed).standard_normal((n, dim)).astype(np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)

@@ -144,16 +144,13 @@ def make_optimizer(params: list[torch.nn.Parameter], lr: float, weight_decay: fl
 
 
 def pick_device(name: str, local_rank: int) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise ckpt.RunFolderError(
-                "device cuda requested but no GPU is visible; use --device cpu"
-            )
-        torch.cuda.set_device(local_rank)
-        return torch.device("cuda", local_rank)
-    return torch.device(name)
+    """The training device: ``cuda`` is this process's GPU (``cuda:LOCAL_RANK``)."""
+    from ..devices import pick_device as pick
+
+    device = pick(name, local_rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    return device
 
 
 def main(
