@@ -77,11 +77,38 @@ def test_shipped_configs_are_valid() -> None:
             r"matching\.verification\.min_inliers",
         ),
         ({"features": {"reader": {"camera": "x"}}}, r"features\.reader\.camera"),
+        ({"features": {"device": "gpu"}}, "'features.device' must be auto, cpu or cuda"),
+        ({"matching": {"device": "cuda:0"}}, "'matching.device' must be auto, cpu or cuda"),
+        ({"descriptors": {"conf": {"device": "tpu"}}}, "--device 'tpu'"),
+        ({"pairs": {"device": "cuda:x"}}, "--device 'cuda:x'"),
     ],
 )
 def test_check_conf_rejects(override: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         sfm.check_conf(merge_conf(sfm.default_conf, override))
+
+
+def test_devices_this_machine_lacks_are_refused_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import torch
+
+    lacking = []
+    if not pycolmap.has_cuda:  # the PyPI wheels
+        lacking += [("features.device=cuda", "pycolmap was built without CUDA")]
+        lacking += [("matching.device=cuda", "pycolmap was built without CUDA")]
+    if not torch.cuda.is_available():
+        lacking += [("descriptors.conf.device=cuda", "CUDA is not available")]
+        lacking += [("pairs.device=cuda", "CUDA is not available")]
+    if not lacking:
+        pytest.skip("this machine has CUDA for both pycolmap and torch")
+    for setting, message in lacking:
+        out = tmp_path / setting.split("=")[0]
+        argv = ["--images", str(ROOT / "data" / "sacre_coeur"), "--outputs", str(out)]
+        assert sfm_cli.main([*argv, "--set", setting]) == 1, setting
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, err
+        assert not out.exists() or not any(out.iterdir())  # nothing written
 
 
 def test_cli_unknown_key_exit_1(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -138,6 +165,10 @@ def test_cli_unknown_key_names_its_source(
     cfg.write_text("features:\n  nested_foo: 1\n")
     assert main([*base, "--config", str(cfg)]) == 1
     assert f"unknown option 'features.nested_foo' in {cfg};" in capsys.readouterr().err
+    assert main([*base, "--set", "features.device=gpu"]) == 1
+    assert "option 'features.device' must be auto, cpu or cuda" in capsys.readouterr().err
+    assert main([*base, "--set", "descriptors.conf.device=gpu"]) == 1
+    assert "--device 'gpu'" in capsys.readouterr().err
     assert not (tmp_path / "o").exists() and not (tmp_path / "poses.txt").exists()
 
 

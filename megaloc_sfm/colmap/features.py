@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from ..config import ConfigError
 from ..errors import UserError
 from .options import camera_mode, extraction_options, reader_options
 
@@ -31,12 +32,17 @@ class FeatureError(UserError):
     """SIFT extraction that could not run or gave nothing."""
 
 
-def device(name: str) -> pycolmap.Device:
-    """``auto``, ``cpu`` or ``cuda`` as a pycolmap.Device."""
-    try:
-        return getattr(pycolmap.Device, str(name).lower())
-    except AttributeError:
-        raise UserError(f"device must be auto, cpu or cuda; got {name!r}") from None
+def device(name: str, option: str = "features.device") -> pycolmap.Device:
+    """``auto``, ``cpu`` or ``cuda`` as a pycolmap.Device (ConfigError naming ``option``)."""
+    key = str(name).lower()
+    if key not in ("auto", "cpu", "cuda"):
+        raise ConfigError(f"option '{option}' must be auto, cpu or cuda; got {name!r}")
+    if key == "cuda" and not pycolmap.has_cuda:
+        raise ConfigError(
+            f"option '{option}' is cuda, but this pycolmap was built without CUDA (the PyPI "
+            "wheels are CPU-only): use auto or cpu, or a pycolmap built with CUDA"
+        )
+    return getattr(pycolmap.Device, key)
 
 
 def extract_database(

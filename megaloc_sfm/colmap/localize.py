@@ -23,7 +23,7 @@ from . import features
 from .matching import match_sift
 from .queries import QueryCamera, camera_for_query, read_query_list
 from .reconstruction import read_model, registered_names
-from .retrieval_stages import descriptor_conf
+from .retrieval_stages import check_retrieval_conf, descriptor_conf
 from .state import fingerprint
 
 logger = logging.getLogger(__name__)
@@ -241,6 +241,9 @@ def main(
     conf = merge_conf(default_conf, conf)
     if conf["fallback"] not in ("none", "top1"):
         raise UserError(f"--fallback must be none or top1; got {conf['fallback']!r}")
+    features.device(conf["features"]["device"], "features.device")
+    if model is None:
+        check_retrieval_conf(conf["descriptors"])
     reference, output = Path(reference), Path(output)
     if not overwrite:
         check_free([output, log_path(output)])

@@ -111,7 +111,7 @@ def match_database(conf: Mapping[str, Any], database: Path, pairs_path: Path) ->
         matching_options=mopts,
         pairing_options=popts,
         verification_options=vopts,
-        device=device(conf["device"]),
+        device=device(conf["device"], "matching.device"),
     )
     with pycolmap.Database.open(database) as db:
         missing = missing_pairs(db, pairs)

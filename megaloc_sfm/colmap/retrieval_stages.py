@@ -21,6 +21,20 @@ def descriptor_conf(desc: Mapping[str, Any]) -> dict[str, Any]:
     return merge_conf(base, desc.get("conf") or {}, "descriptors.conf")
 
 
+def check_retrieval_conf(
+    desc: Mapping[str, Any], pairs_overrides: Mapping[str, Any] | None = None
+) -> None:
+    """The descriptor (and pairs) settings, devices included, checked before any work."""
+    from .. import extract, pairs
+    from ..devices import pick_device
+
+    pick_device(extract.get_conf(descriptor_conf(desc))["device"])
+    if pairs_overrides is not None:
+        pconf = pairs.get_conf(dict(pairs_overrides))
+        if pconf["index"] == "torch":
+            pick_device(pconf["device"])
+
+
 def megaloc_descriptors(
     desc: Mapping[str, Any],
     images: Path,

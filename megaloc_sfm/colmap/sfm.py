@@ -24,7 +24,7 @@ from ..config import ConfigError, merge_conf, save_yaml
 from ..errors import UserError
 from . import features, matching, reconstruction
 from .options import camera_mode, check_options
-from .retrieval_stages import megaloc_descriptors, megaloc_pairs
+from .retrieval_stages import check_retrieval_conf, megaloc_descriptors, megaloc_pairs
 from .state import StageState, file_signature, fingerprint
 
 logger = logging.getLogger(__name__)
@@ -67,6 +67,10 @@ def check_conf(conf: Mapping[str, Any]) -> None:
     if int(conf["num_pairs"]) < 1:
         raise ConfigError(f"option 'num_pairs' must be at least 1; got {conf['num_pairs']}")
     f, m, mp = conf["features"], conf["matching"], conf["mapping"]
+    features.device(f["device"], "features.device")
+    features.device(m["device"], "matching.device")
+    if conf["retrieval"] == "megaloc":
+        check_retrieval_conf(conf["descriptors"], conf["pairs"])
     camera_mode(f["camera_mode"])
     check_options(pycolmap.FeatureExtractionOptions, f["extraction"], "features.extraction")
     check_options(pycolmap.ImageReaderOptions, f["reader"], "features.reader")
