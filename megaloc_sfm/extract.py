@@ -160,6 +160,9 @@ def run(
     out = shard_path(output, rank, world) if world > 1 else output
     check_output(out)
     names = names[rank::world]
+    if world > 1:
+        logger.info("rank %d of %d (LOCAL_RANK %d): %d image(s) -> %s", rank, world, local,
+                    len(names), out)  # fmt: skip
     device = (
         next(model.parameters()).device if model is not None else pick_device(conf["device"], local)
     )

@@ -1,10 +1,11 @@
-"""Sharded extraction (torchrun's RANK/WORLD_SIZE, on the CPU) and megaloc-merge."""
+"""Sharded extraction (multi-node torchrun on the CPU) and megaloc-merge."""
 
 from __future__ import annotations
 
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -32,31 +33,45 @@ SOURCES = {
 }
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @pytest.fixture(scope="module")
 def sharded(tmp_path_factory, data_dir: Path, fill_rule_weights: Path, fill_rule_model):
-    """Two CPU processes with RANK=0/1, WORLD_SIZE=2, plus an in-process reference run."""
+    """Multi-node torchrun on this machine: 2 nodes x 1 process (RANK 0/1, LOCAL_RANK 0 on both),
+    plus an in-process reference run."""
     tmp = tmp_path_factory.mktemp("shards")
     images = tmp / "images"
     for dst, src in SOURCES.items():
         (images / dst).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(data_dir / src, images / dst)
     out = tmp / "feats.h5"
+    port = str(free_port())
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     procs = []
-    for rank in range(2):
-        env = {**os.environ, "RANK": str(rank), "WORLD_SIZE": "2", "LOCAL_RANK": str(rank)}
-        env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-        cmd = [sys.executable, "-m", "megaloc_sfm.cli.extract", "--images", str(images)]
+    for node in range(2):
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node-rank"]
+        cmd += [str(node), "--nproc-per-node", "1", "--master-addr", "127.0.0.1"]
+        cmd += ["--master-port", port, "-m", "megaloc_sfm.cli.extract", "--images", str(images)]
         cmd += ["--output", str(out), "--weights", str(fill_rule_weights), "--conf", CONF]
         cmd += ["--num-workers", "0", "--device", "auto"]
-        procs.append(subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True))
+        procs.append(
+            subprocess.Popen(
+                cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+            )
+        )
     info = resolve_weights(fill_rule_weights)
     ref = tmp / "ref.h5"
     conf = get_conf(CONF)
     conf["num_workers"] = 0
     run(conf, images, ref, model=fill_rule_model, weights_info=info, shard=(0, 1))
-    for p in procs:
+    for node, p in enumerate(procs):
         log = p.communicate(timeout=600)[0]
         assert p.returncode == 0, log
+        assert f"rank {node} of 2 (LOCAL_RANK 0)" in log, log
     return images, out, ref, info
 
 
