@@ -257,11 +257,12 @@ def test_train_on_cuda(tmp_path: Path, data_dir: Path, fill_rule_weights: Path) 
     from megaloc_sfm.train import toydata
 
     photos = toydata.load_photos(sorted((data_dir / "lund" / "images").glob("*.jpg"))[:4])
+    folders = toydata.make_folders(tmp_path / "data", photos)
     conf = {
         "seed": 1,
         "device": "cuda",
         "weights": str(fill_rule_weights),
-        "datasets": [{"type": "folders", "root": str(toydata.make_folders(tmp_path, photos))}],
+        "datasets": [{"type": "folders", "root": str(folders)}],
         "train": {"iterations": 2, "places_per_batch": 2, "image_size": 126, "warmup": 0,
                   "lr": 1e-4, "num_workers": 0, "log_every": 1, "precision": "bf16"},
     }  # fmt: skip
