@@ -47,7 +47,7 @@ if [ "$DRY" = 1 ]; then
   DEV=cpu SIZES="2000" PREC="fp32 bf16" BATCH="1" TRAIN="--device cpu --subbatches 2 --places 2
     --size 126 --iterations 1 --warmup 0"
 else
-  DEV=cuda SIZES="10000 50000" PREC="fp32 bf16 fp16" BATCH="1 32" TRAIN="--iterations 3 --warmup 1"
+  DEV=cuda SIZES="10000 50000" PREC="fp32 bf16 fp16" BATCH="32" TRAIN="--iterations 3 --warmup 1"
 fi
 step tests 210 "$RES/tests.log" python3 -m pytest -q -rP -p no:cacheprovider \
   tests/test_gpu.py tests/test_devices.py
