@@ -24,7 +24,7 @@ from datetime import date
 
 import torch
 
-PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+PRECISIONS = ("fp32", "bf16", "fp16")  # megaloc_sfm.extract_env.PRECISIONS
 
 
 def measure(device: str, fused: bool, precision: str, batch: int, size: int, iters: int) -> dict:

@@ -309,7 +309,7 @@ def topk(
     qb, dbb = block_sizes(Nq, Nd, memory_budget_mb)
     stats.query_block, stats.db_block = qb, dbb
     db_dev, db_f32 = _place(db, dev, bf16, memory_budget_mb)
-    dtype = torch.bfloat16 if bf16 else torch.float32
+    dtype = db_dev.dtype  # bfloat16 or float32: the scanned copy's
     blocks = range(0, Nq, qb)
     with exact_fp32():  # float32 products stay float32 (no TF32) whatever the caller set
         for q0 in tqdm(blocks, desc="top-k", unit="block", disable=not progress):

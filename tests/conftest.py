@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+from collections.abc import Mapping
 from pathlib import Path
 
 import h5py
@@ -52,6 +54,14 @@ def hloc_names(path: Path) -> list[str]:
 
         fd.visititems(visit)
     return sorted(set(names))
+
+
+def copy_images(root: Path, sources: Mapping[str, str]) -> Path:
+    """Copy bundled photos into ``root``: ``{name under root: path under data/}``."""
+    for dst, src in sources.items():
+        (root / dst).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(DATA / src, root / dst)
+    return root
 
 
 def write_h5(path: Path, descs: dict[str, np.ndarray], half: bool = False) -> Path:

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import hloc_names
+from conftest import copy_images, hloc_names
 from PIL import Image
 
 from megaloc_sfm.cli.extract import main as cli_main
@@ -55,12 +55,8 @@ def independent_input(path: Path, size: tuple[int, int]) -> torch.Tensor:
 
 
 @pytest.fixture(scope="module")
-def images(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
-    root = tmp_path_factory.mktemp("images")
-    for dst, src in SOURCES.items():
-        (root / dst).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(data_dir / src, root / dst)
-    return root
+def images(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return copy_images(tmp_path_factory.mktemp("images"), SOURCES)
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,6 @@ from __future__ import annotations
 import copy
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from conftest import write_h5
+from conftest import copy_images, write_h5
 
 from megaloc_sfm.extract import get_conf, run
 from megaloc_sfm.io.h5 import read_attrs, read_descriptors
@@ -159,12 +158,8 @@ def test_reference_descriptors_on_cuda(cuda_model, data_dir: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def images(tmp_path_factory, data_dir: Path) -> Path:
-    root = tmp_path_factory.mktemp("gpu_images")
-    for dst, src in SOURCES.items():
-        (root / dst).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(data_dir / src, root / dst)
-    return root
+def images(tmp_path_factory) -> Path:
+    return copy_images(tmp_path_factory.mktemp("gpu_images"), SOURCES)
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from conftest import copy_images
 
 from megaloc_sfm.cli.merge import main as merge_cli
 from megaloc_sfm.extract import get_conf, run
@@ -40,14 +41,11 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def sharded(tmp_path_factory, data_dir: Path, fill_rule_weights: Path, fill_rule_model):
+def sharded(tmp_path_factory, fill_rule_weights: Path, fill_rule_model):
     """Multi-node torchrun on this machine: 2 nodes x 1 process (RANK 0/1, LOCAL_RANK 0 on both),
     plus an in-process reference run."""
     tmp = tmp_path_factory.mktemp("shards")
-    images = tmp / "images"
-    for dst, src in SOURCES.items():
-        (images / dst).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(data_dir / src, images / dst)
+    images = copy_images(tmp / "images", SOURCES)
     out = tmp / "feats.h5"
     port = str(free_port())
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}

@@ -30,12 +30,11 @@ def small_images(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Pa
 
 
 def _run(images: Path, out: Path, *extra: str) -> int:
-    """megaloc-sfm on ``images``, with seeded verification RANSAC (reproducible models)."""
-    seeded = out.parent / "seeded.yaml"
-    # Seeded verification, and registration thresholds that let all 4 photos in whatever the
-    # thread count (the default 30 inliers leaves one photo out with 1 thread, not with 2).
-    seeded.write_text(
-        "matching:\n  verification:\n    ransac:\n      random_seed: 0\n"
+    """megaloc-sfm on ``images`` (verification RANSAC is seeded by default: reproducible models)."""
+    thresholds = out.parent / "thresholds.yaml"
+    # registration thresholds that let all 4 photos in whatever the thread count (the default
+    # 30 inliers leaves one photo out with 1 thread, not with 2)
+    thresholds.write_text(
         "mapping:\n  incremental:\n    mapper:\n"
         "      abs_pose_min_num_inliers: 15\n      abs_pose_min_inlier_ratio: 0.1\n"
     )
@@ -46,7 +45,7 @@ def _run(images: Path, out: Path, *extra: str) -> int:
             "--outputs",
             str(out),
             "--config",
-            str(seeded),
+            str(thresholds),
             "--retrieval",
             "exhaustive",
             "--max-image-size",

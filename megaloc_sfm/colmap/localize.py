@@ -241,7 +241,7 @@ def main(
     conf = merge_conf(default_conf, conf)
     if conf["fallback"] not in ("none", "top1"):
         raise UserError(f"--fallback must be none or top1; got {conf['fallback']!r}")
-    features.device(conf["features"]["device"], "features.device")
+    features.device(conf["features"]["device"])
     if model is None:
         check_retrieval_conf(conf["descriptors"])
     reference, output = Path(reference), Path(output)

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from .. import devices
 from ..config import merge_conf, save_yaml
 from . import checkpoint as ckpt
 from . import distributed as dist
@@ -145,9 +146,7 @@ def make_optimizer(params: list[torch.nn.Parameter], lr: float, weight_decay: fl
 
 def pick_device(name: str, local_rank: int) -> torch.device:
     """The training device: ``cuda`` is this process's GPU (``cuda:LOCAL_RANK``)."""
-    from ..devices import pick_device as pick
-
-    device = pick(name, local_rank)
+    device = devices.pick_device(name, local_rank)
     if device.type == "cuda":
         torch.cuda.set_device(device)
     return device
