@@ -140,6 +140,16 @@ def _output_free(path: Path, overwrite: bool, what: str) -> None:
         raise EvaluationError(f"{what} {path} already exists; pass --overwrite to replace it")
 
 
+def _clear_predictions(folder: Path) -> None:
+    """Remove an earlier run's pictures and table from ``folder`` (``--overwrite``)."""
+    old = [*folder.glob("*.png"), folder / "predictions.tsv"]
+    old = [p for p in old if p.is_file()]
+    for p in old:
+        p.unlink()
+    if old:
+        logger.info("removed %d file(s) of an earlier run from %s", len(old), folder)
+
+
 def write_predictions(
     path: Path,
     query_names: Sequence[str],
@@ -199,6 +209,8 @@ def evaluate(
         if predictions_dir is None:
             raise EvaluationError("pictures asked for but no predictions folder given")
         predictions_dir = Path(predictions_dir)
+        if predictions_dir.is_file():
+            raise EvaluationError(f"the predictions folder {predictions_dir} is a file")
         _output_free(predictions_dir, overwrite, "predictions folder")
     db_names = list_images(database_dir)
     q_names = list_images(query_dir)
@@ -266,6 +278,7 @@ def evaluate(
         order = sel[first[sel] != 0] if pconf["failures_only"] else sel
         chosen = order[: int(pconf["num"])].tolist()
         predictions_dir.mkdir(parents=True, exist_ok=True)
+        _clear_predictions(predictions_dir)  # no stale picture may pass for this run's
         write_predictions(
             predictions_dir / "predictions.tsv", q_names, db_names, indices, scores, gt.positives
         )
@@ -301,6 +314,10 @@ def main(
     refused unless ``overwrite``.
     """
     output = Path(output)
+    if output.is_dir():
+        raise EvaluationError(
+            f"--output must be a file path (e.g. {output / 'results.json'}), not a folder: {output}"
+        )
     _output_free(output, overwrite, "results file")
     result = evaluate(conf, database_dir, query_dir, overwrite=overwrite, **kwargs)
     output.parent.mkdir(parents=True, exist_ok=True)

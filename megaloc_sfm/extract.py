@@ -22,6 +22,7 @@ the sorted names and writes ``FILE.rank{rank}-of-{world_size}.h5`` next to
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,12 +55,12 @@ from .extract_io import (
     HINT,
     DescriptorWriter,
     check_compatible,
+    journal_dir,
     precheck,
     release_inherited_locks,
-    remove_outputs,
     shard_path,
 )
-from .io.h5 import list_names, read_attrs, read_fingerprints
+from .io.h5 import DescriptorFileError, list_names, read_attrs, read_fingerprints
 from .io.images import ImageReadError, list_images, read_image
 
 __all__ = [
@@ -159,6 +160,9 @@ def run(
     rank, world, local = shard_from_env() if shard is None else (shard[0], shard[1], shard[0])
     out = shard_path(output, rank, world) if world > 1 else output
     check_output(out)
+    if out.is_symlink():  # update the file the link points to, keep the link
+        out = out.resolve()
+        check_output(out)
     names = names[rank::world]
     if world > 1:
         logger.info("rank %d of %d (LOCAL_RANK %d): %d image(s) -> %s", rank, world, local,
@@ -167,13 +171,14 @@ def run(
         next(model.parameters()).device if model is not None else pick_device(conf["device"], local)
     )
     autocast_for(conf["precision"], device)  # unsupported precision: refused before any work
-    if overwrite:
-        remove_outputs(out)
-    else:  # other preprocessing/model: refused before the weights are loaded
+    current = {n: fingerprint(image_dir / n) for n in names}
+    if not overwrite:  # other preprocessing/model: refused before the weights are loaded
         cheap = file_attrs(conf, None)
         precheck(out, cheap)
         if world > 1:
             precheck(output, cheap)
+        if model is None and _complete(out, output if world > 1 else None, names, current):
+            return _nothing_to_do(conf, out, names, weights)
     if model is None:
         from .weights import load_megaloc
 
@@ -186,24 +191,20 @@ def run(
     attrs["image_root"] = str(image_dir.resolve())
     if world > 1:
         attrs["shard"] = f"{rank}/{world}"
-    writer = DescriptorWriter(out, attrs, fold_every=conf["fold_every"])
+    writer = DescriptorWriter(out, attrs, fold_every=conf["fold_every"], overwrite=overwrite)
     done = writer.open()
     try:
         recorded = read_fingerprints(out) if done else {}
-        if world > 1 and output.exists():  # names of an earlier merged file count as done
+        if world > 1 and output.exists() and not overwrite:
+            # names of an earlier merged file count as done
             check_compatible(output, read_attrs(output), attrs, HINT)
             done |= set(list_names(output))
             recorded = {**read_fingerprints(output), **recorded}
     except BaseException:
         writer.close()
         raise
-    current = {n: fingerprint(image_dir / n) for n in names}
-    # a name without a recorded fingerprint (older files) counts as unchanged
     report = ExtractReport(output=out)
-    report.changed = [n for n in names if n in done and recorded.get(n, current[n]) != current[n]]
-    changed = set(report.changed)
-    report.skipped = [n for n in names if n in done and n not in changed]
-    todo = [n for n in names if n not in done or n in changed]
+    report.changed, report.skipped, todo = _plan(names, done, recorded, current)
     if report.skipped:
         logger.info("%d image(s) already in %s are skipped", len(report.skipped), out)
     if report.changed:
@@ -218,6 +219,61 @@ def run(
             _extract(conf, model, device, image_dir, todo, current, writer, report)
     finally:
         writer.close()
+    _summary(report, len(names))
+    return report
+
+
+def _plan(
+    names: Sequence[str],
+    done: set[str],
+    recorded: Mapping[str, tuple[int, int]],
+    current: Mapping[str, tuple[int, int]],
+) -> tuple[list[str], list[str], list[str]]:
+    """``(changed, skipped, todo)``: names whose file changed, names done, names to extract.
+
+    A name without a recorded fingerprint (older files) counts as unchanged.
+    """
+    changed = [n for n in names if n in done and recorded.get(n, current[n]) != current[n]]
+    redo = set(changed)
+    skipped = [n for n in names if n in done and n not in redo]
+    todo = [n for n in names if n not in done or n in redo]
+    return changed, skipped, todo
+
+
+def _complete(
+    out: Path, merged: Path | None, names: Sequence[str], current: Mapping[str, tuple[int, int]]
+) -> bool:
+    """Whether ``out`` (and an earlier ``merged`` file) already hold every name, unchanged.
+
+    Read without the model or a lock; a journal left by an interrupted run means "no"
+    (it must be folded by a writer).
+    """
+    if not out.is_file() or journal_dir(out).exists():
+        return False
+    try:
+        done, recorded = set(list_names(out)), read_fingerprints(out)
+        if merged is not None and merged.is_file():
+            done |= set(list_names(merged))
+            recorded = {**read_fingerprints(merged), **recorded}
+    except DescriptorFileError:
+        return False  # the writer reports it
+    return not _plan(names, done, recorded, current)[2]
+
+
+def _nothing_to_do(
+    conf: Mapping[str, Any], out: Path, names: Sequence[str], weights: str | Path | None
+) -> ExtractReport:
+    """Every image is in ``out``: report it without loading the model.
+
+    Weights given explicitly (``weights`` or ``$MEGALOC_WEIGHTS``) are still compared
+    with the file's (by SHA-256); weights from the hub are not looked up.
+    """
+    from .weights import ENV_VAR, resolve_weights
+
+    if weights or os.environ.get(ENV_VAR):
+        check_compatible(out, read_attrs(out), file_attrs(conf, resolve_weights(weights)), HINT)
+    logger.info("every image is already in %s: nothing to extract, model not loaded", out)
+    report = ExtractReport(output=out, skipped=list(names))
     _summary(report, len(names))
     return report
 

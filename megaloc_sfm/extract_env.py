@@ -85,10 +85,23 @@ def fingerprint(path: Path) -> tuple[int, int]:
     return (int(st.st_size), int(st.st_mtime_ns))
 
 
-def check_output(output: str | Path) -> None:
-    """Refuse an ``output`` that is a folder (or names one with a trailing slash)."""
+#: file name endings accepted for descriptor files
+H5_SUFFIXES = (".h5", ".hdf5")
+
+
+def check_output(output: str | Path, option: str = "--output") -> None:
+    """Refuse an ``output`` that is a folder or does not end in ``.h5``/``.hdf5``.
+
+    The suffix rule keeps ``--overwrite`` from ever deleting a file that is not a
+    descriptor file (a photo, a pairs list) given by mistake.
+    """
     raw = os.fspath(output)
     if raw.endswith(("/", os.sep)) or Path(raw).is_dir():
         raise ExtractError(
-            f"--output must be a .h5 file path, not a folder: {raw} (e.g. {Path(raw) / 'feats.h5'})"
+            f"{option} must be a .h5 file path, not a folder: {raw} (e.g. {Path(raw) / 'feats.h5'})"
+        )
+    if Path(raw).suffix.lower() not in H5_SUFFIXES:
+        raise ExtractError(
+            f"{option} must be an HDF5 file path ending in .h5 (or .hdf5): {raw} "
+            f"(e.g. {Path(raw).with_suffix('.h5')})"
         )

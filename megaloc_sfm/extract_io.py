@@ -32,6 +32,7 @@ import json
 import logging
 import os
 import shutil
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -57,7 +58,9 @@ COMPAT_KEYS = ("model", "descriptor_dim", "weights", "preprocessing")
 #: attributes whose values are joined (``"bf16,fp32"``) when runs differ
 UNION_KEYS = ("precision", "dtype")
 #: what to do about a descriptor file that cannot take new descriptors
-HINT = "Delete it, pass --overwrite to megaloc-extract, or choose another descriptor file."
+HINT = (
+    "Delete it, start it anew with megaloc-extract --overwrite, or choose another descriptor file."
+)
 
 
 class IncompatibleFileError(UserError, ValueError):
@@ -136,6 +139,19 @@ def merge_attrs(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _read_journal(
+    path: Path,
+) -> tuple[list[str], np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
+    """One journal file: ``(names, descriptors [B, D], image_sizes [B, 2], fingerprints)``."""
+    with np.load(path, allow_pickle=False) as z:
+        names = [str(n) for n in z["names"]]
+        extra = None
+        if "fingerprints" in z.files:
+            fp = z["fingerprints"]
+            extra = {k: fp[:, i] for i, k in enumerate(FINGERPRINT_KEYS)}
+        return names, z["descriptors"], z["image_sizes"], extra
+
+
 def _fsync_dir(path: Path) -> None:
     with contextlib.suppress(OSError):
         fd = os.open(path, os.O_RDONLY)
@@ -165,6 +181,8 @@ class DescriptorWriter:
         attrs: file attributes of this run (model, weights, preprocessing, ...).
         fold_every: journal size (descriptors) that triggers a fold, at least.
         hint: what the user can do when the file is incompatible.
+        overwrite: start the file anew: once the lock is held, the file and any
+            journal of an earlier run are deleted (``--overwrite``).
     """
 
     def __init__(
@@ -174,8 +192,10 @@ class DescriptorWriter:
         *,
         fold_every: int = 2048,
         hint: str = HINT,
+        overwrite: bool = False,
     ) -> None:
         self.output = Path(output)
+        self.overwrite = overwrite
         self.attrs = dict(attrs)
         self.fold_every = max(1, int(fold_every))
         self.hint = hint
@@ -202,6 +222,11 @@ class DescriptorWriter:
     def _open(self) -> set[str]:
         self._acquire_lock()
         meta = self.dir / "meta.json"
+        if self.overwrite:  # only now: a running writer's lock makes --overwrite wait its turn
+            self.output.unlink(missing_ok=True)
+            for old in self.dir.iterdir():
+                if old.name != "lock":
+                    old.unlink()
         if self.output.exists():
             try:
                 existing = read_attrs(self.output)
@@ -288,22 +313,12 @@ class DescriptorWriter:
             write_attrs(fd, merge_attrs(old, self.attrs))
             for j in journals:
                 try:
-                    with np.load(j, allow_pickle=False) as z:
-                        names = [str(n) for n in z["names"]]
-                        extra = None
-                        if "fingerprints" in z.files:
-                            fp = z["fingerprints"]
-                            extra = {k: fp[:, i] for i, k in enumerate(FINGERPRINT_KEYS)}
-                        added += write_entries(
-                            fd,
-                            names,
-                            z["descriptors"],
-                            z["image_sizes"],
-                            replace=True,
-                            group_attrs=extra,
-                        )
-                except (OSError, ValueError, KeyError) as err:  # only on disk faults
+                    names, desc, sizes, extra = _read_journal(j)
+                except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
                     logger.warning("unreadable journal %s (%s); its images are redone", j, err)
+                    continue
+                # a write error (disk full, ...) is not caught: the journal stays for the next run
+                added += write_entries(fd, names, desc, sizes, replace=True, group_attrs=extra)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, self.output)
@@ -372,9 +387,3 @@ def precheck(output: Path, attrs: dict[str, Any], hint: str = HINT) -> None:
             return
         if isinstance(old, dict):
             check_compatible(output, old, attrs, hint)
-
-
-def remove_outputs(output: Path) -> None:
-    """Delete a descriptor file and its journal (for ``--overwrite``)."""
-    output.unlink(missing_ok=True)
-    shutil.rmtree(journal_dir(output), ignore_errors=True)

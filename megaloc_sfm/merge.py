@@ -22,6 +22,7 @@ import numpy as np
 
 from .config import merge_conf
 from .errors import UserError
+from .extract_env import ExtractError, check_output
 from .extract_io import check_compatible, journal_dir, merge_attrs
 from .io.h5 import DESCRIPTOR_KEY, list_names, read_attrs, write_attrs
 
@@ -68,7 +69,30 @@ def find_shards(output: str | Path) -> list[Path]:
     return [ranks[r] for r in range(world)]
 
 
-def _check_inputs(inputs: Sequence[Path]) -> list[dict[str, Any]]:
+def _check_shard_sets(inputs: Sequence[Path], attrs: Sequence[Mapping[str, Any]]) -> None:
+    """Refuse shards (attribute ``shard = "r/w"``) whose set of ``w`` ranks is incomplete."""
+    sets: dict[int, dict[int, Path]] = {}
+    for p, a in zip(inputs, attrs, strict=True):
+        m = re.fullmatch(r"(\d+)/(\d+)", str(a.get("shard") or ""))
+        if m:
+            sets.setdefault(int(m.group(2)), {})[int(m.group(1))] = p
+    for world, ranks in sets.items():
+        missing = [r for r in range(world) if r not in ranks]
+        if missing:
+            raise MergeError(
+                f"incomplete shard set: {', '.join(map(str, ranks.values()))} "
+                f"{'is' if len(ranks) == 1 else 'are'} of {world} shards, rank(s) "
+                f"{', '.join(map(str, missing))} missing; pass every shard (or merge the whole "
+                "set with megaloc-merge --output FILE.h5 alone)"
+            )
+
+
+def _check_inputs(inputs: Sequence[Path], completing: bool = False) -> list[dict[str, Any]]:
+    """Every input's attributes, after checking they can be joined.
+
+    ``completing``: the first input is the existing output, which the others complete
+    (then a partial shard set is allowed: the rest is in the output already).
+    """
     attrs = []
     for p in inputs:
         if not p.is_file():
@@ -79,6 +103,8 @@ def _check_inputs(inputs: Sequence[Path]) -> list[dict[str, Any]]:
                 "megaloc-extract command to complete it before merging"
             )
         attrs.append(read_attrs(p))
+    if not completing:
+        _check_shard_sets(inputs, attrs)
     for p, a in zip(inputs[1:], attrs[1:], strict=True):
         check_compatible(
             p, attrs[0], a, f"All inputs must come from the same settings as {inputs[0]}."
@@ -102,21 +128,24 @@ def main(
             kept, its settings checked) unless ``overwrite``.
     """
     conf = merge_conf(default_conf, conf)
-    raw = os.fspath(output)
-    if raw.endswith(("/", os.sep)) or Path(raw).is_dir():
-        raise MergeError(f"--output must be a .h5 file path, not a folder: {raw}")
+    try:
+        check_output(output)
+    except ExtractError as err:
+        raise MergeError(str(err)) from None
     output = Path(output)
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise MergeError("no input file to merge")
-    if output.exists() and not overwrite and output.resolve() not in {p.resolve() for p in inputs}:
+    completing = output.exists() and not overwrite
+    if completing and output.resolve() not in {p.resolve() for p in inputs}:
         inputs = [output, *inputs]
-    attrs = _check_inputs(inputs)
+    attrs = _check_inputs(inputs, completing)
     merged: dict[str, Any] = {}
     for a in attrs:
         merged = merge_attrs(merged, a) if merged else dict(a)
     merged.pop("shard", None)
 
+    output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_name(output.name + ".merge.tmp")
     where: dict[str, Path] = {}
     try:

@@ -15,7 +15,7 @@ import copy
 import inspect
 import logging
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +26,7 @@ import torch
 from .config import ConfigError, merge_conf
 from .devices import check_device_name, pick_device
 from .errors import UserError
-from .io.h5 import list_names, read_descriptors
+from .io.h5 import list_names, read_attrs, read_descriptors
 from .io.pairs import check_pair_names, read_image_list, write_pairs
 from .retrieval import TopkStats, topk
 
@@ -70,6 +70,8 @@ def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
     if out["precision"] not in ("fp32", "bf16"):
         raise ConfigError(f"conf.precision must be 'fp32' or 'bf16', not {out['precision']!r}")
     check_device_name(out["device"])
+    if out["min_score"] is not None and not np.isfinite(float(out["min_score"])):
+        raise ConfigError(f"conf.min_score must be a finite number, not {out['min_score']!r}")
     if int(out["num"]) < 0 or int(out["sequential"]) < 0:
         raise ConfigError("conf.num and conf.sequential must be >= 0")
     if int(out["num"]) == 0 and int(out["sequential"]) == 0:
@@ -91,8 +93,13 @@ def _select(
     names: str | Path | Sequence[str] | None,
     role: str,
     where: str,
+    unreadable: Collection[str] = (),
 ) -> list[str]:
-    """hloc's ``parse_names``: a prefix filter over ``pool``, else a list, else the pool."""
+    """hloc's ``parse_names``: a prefix filter over ``pool``, else a list, else the pool.
+
+    Listed names in ``unreadable`` (images that could not be read, already reported)
+    are left out instead of refused.
+    """
     if prefix is not None:
         pre = (prefix,) if isinstance(prefix, str) else tuple(prefix)
         out = [n for n in pool if n.startswith(pre)]
@@ -108,6 +115,15 @@ def _select(
         else:
             out = list(dict.fromkeys(names))
         missing = sorted(set(out) - set(pool))
+        if unreadable and missing:
+            gone = set(missing) & set(unreadable)
+            out = [n for n in out if n not in gone]
+            missing = [n for n in missing if n not in gone]
+            if gone:
+                logger.warning(
+                    "%d %s image(s) of --%s-list could not be read and get no pairs",
+                    len(gone), role, role,
+                )  # fmt: skip
         if missing:
             shown = ", ".join(map(repr, missing[:5])) + (" ..." if len(missing) > 5 else "")
             raise PairsError(
@@ -169,6 +185,32 @@ def resolve_output(path: str | Path, default_name: str, what: str = "pairs file"
     return p
 
 
+#: file attributes that must agree for descriptors of two files to be compared
+SAME_MODEL_KEYS = ("model", "descriptor_dim", "weights_sha256")
+
+
+def check_same_model(files: Sequence[Path]) -> None:
+    """Refuse descriptor files made by different models or weights (PairsError).
+
+    Compared where both files record the attribute (files of other tools may not);
+    weights by SHA-256.
+    """
+    seen: dict[str, tuple[Path, Any]] = {}
+    for f in dict.fromkeys(files):
+        attrs = read_attrs(f)
+        for key in SAME_MODEL_KEYS:
+            value = attrs.get(key)
+            if value in (None, ""):
+                continue
+            first = seen.setdefault(key, (f, value))
+            if str(first[1]) != str(value):
+                raise PairsError(
+                    f"{first[0]} and {f} were made with different {key.replace('_sha256', '')} "
+                    f"({first[1]} vs {value}), so their descriptors cannot be compared; "
+                    "extract both with the same model and weights"
+                )
+
+
 def _paths(p: str | Path | Sequence[str | Path]) -> list[Path]:
     return [Path(p)] if isinstance(p, str | Path) else [Path(x) for x in p]
 
@@ -184,12 +226,15 @@ def retrieve(
     db_list: str | Path | Sequence[str] | None = None,
     db_model: str | Path | None = None,
     db_descriptors: str | Path | Sequence[str | Path] | None = None,
+    unreadable: Collection[str] = (),
     progress: bool = True,
 ) -> Retrieval:
     """Select queries and database like hloc and run the top-k (see module doc).
 
     ``query_pool`` restricts the names taken from ``descriptors`` (and the
     database when ``db_descriptors`` is None), e.g. to the images of a folder.
+    ``unreadable``: images that could not be read (so have no descriptor); a list
+    or reconstruction naming them leaves them out instead of failing.
     """
     conf = get_conf(conf)
     # a device this machine lacks is refused before any file is read
@@ -205,9 +250,11 @@ def retrieve(
         qpool = [n for n in qpool if n in keep]
         if db_descriptors is None:
             dpool = qpool
-    queries = _select(qpool, query_prefix, query_list, "query", qwhere)
+    check_same_model(qfiles if db_descriptors is None else [*qfiles, *dfiles])
+    queries = _select(qpool, query_prefix, query_list, "query", qwhere, unreadable)
     if db_model is not None:
-        db = model_names(db_model)
+        gone = set(unreadable) - set(dpool)
+        db = [n for n in model_names(db_model) if n not in gone]
         missing = sorted(set(db) - set(dpool))
         if missing:
             raise PairsError(
@@ -215,7 +262,7 @@ def retrieve(
                 f"in {dwhere}: {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}"
             )
     else:
-        db = _select(dpool, db_prefix, db_list, "db", dwhere)
+        db = _select(dpool, db_prefix, db_list, "db", dwhere, unreadable)
     check_pair_names([*queries, *db], f"{qwhere} / {dwhere}")
     if int(conf["num"]) == 0:  # sequential pairs only: the names suffice
         logger.info("num is 0: no retrieval, %d query name(s) for sequential pairs", len(queries))
@@ -235,6 +282,12 @@ def retrieve(
     else:
         _, db_x = read_descriptors(dfiles, db)
         _, q_x = read_descriptors(qfiles, queries)
+    if q_x.shape[1] != db_x.shape[1]:
+        raise PairsError(
+            f"the query descriptors ({qwhere}) have {q_x.shape[1]} dimensions and the database "
+            f"descriptors ({dwhere}) {db_x.shape[1]}: they come from different models and "
+            "cannot be compared"
+        )
     if not np.isfinite(db_x).all() or not np.isfinite(q_x).all():
         raise PairsError(f"descriptors in {qwhere} / {dwhere} hold NaN or infinite values")
 

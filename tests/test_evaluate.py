@@ -268,10 +268,18 @@ def test_corridor_end_to_end_cli(
     assert len(cache) == 2
     assert main(argv) == 1
     mtimes = [c.stat().st_mtime_ns for c in cache]
-    shutil.rmtree(pred)
-    assert main([*argv, "--overwrite"]) == 0
+    # --overwrite with fewer pictures: the earlier run's pictures do not stay behind
+    fewer = [
+        ("2" if a == "3" and argv[i - 1] == "--save-predictions" else a) for i, a in enumerate(argv)
+    ]
+    assert main([*fewer, "--overwrite"]) == 0
     assert [c.stat().st_mtime_ns for c in cache] == mtimes
     assert json.loads(out.read_text())["recall"] == res["recall"]
+    assert sorted(pred.glob("*.png")) == pictures[:2]
+    # a folder as --output is refused before any work
+    folder = [(str(tmp_path) if a == str(out) else a) for a in argv]
+    assert main([*folder, "--overwrite"]) == 1
+    assert "--output must be a file path" in capsys.readouterr().err
 
 
 def test_utm_named_set_end_to_end(tmp_path: Path, data_dir: Path, fill_rule_model) -> None:

@@ -226,7 +226,8 @@ def test_mismatched_settings_refused(
     msg = str(err.value)
     assert str(out) in msg and "preprocessing.resize" in msg
     assert msg.endswith(
-        "Delete it, pass --overwrite to megaloc-extract, or choose another descriptor file."
+        "Delete it, start it anew with megaloc-extract --overwrite, or choose another descriptor "
+        "file."
     )
     assert "--output" not in msg
     other = WeightsInfo(info.path, "argument", "/elsewhere/other.safetensors", sha256="ab" * 32)
@@ -392,5 +393,63 @@ def test_incompatible_file_refused_before_loading(
     assert cli_main([*args, "--weights", str(tmp_path / "no.safetensors")]) == 1
     err = capsys.readouterr().err
     assert f"{out} was made with other settings" in err
-    assert "Delete it, pass --overwrite to megaloc-extract, or choose another descriptor" in err
+    assert "start it anew with megaloc-extract --overwrite, or choose another descriptor" in err
     assert out.read_bytes() == before and not journal_dir(out).exists()
+
+
+def test_a_complete_file_needs_no_weights(
+    tmp_path: Path, images: Path, reference: Path, fill_rule_weights: Path, monkeypatch, caplog
+) -> None:
+    """Nothing missing: no model is loaded (no hub lookup); explicit weights are still checked."""
+    out = tmp_path / "f.h5"
+    shutil.copy(reference, out)
+    before = out.read_bytes()
+    monkeypatch.delenv("MEGALOC_WEIGHTS", raising=False)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    args = ["--images", str(images), "--output", str(out), "--conf", CONF]
+    assert cli_main(args) == 0  # without weights anywhere: status 2 if they were looked for
+    assert out.read_bytes() == before
+    with caplog.at_level(logging.INFO, logger="megaloc_sfm.extract"):
+        report = run(CONF, images, out)
+    assert report.skipped == sorted(SOURCES) and not report.extracted
+    assert "nothing to extract, model not loaded" in caplog.text
+    other = tmp_path / "other.safetensors"
+    other.write_bytes(b"other weights")  # only hashed, never loaded
+    with pytest.raises(IncompatibleFileError, match="weights: sha256"):
+        run(CONF, images, out, weights=other)
+    monkeypatch.setenv("MEGALOC_WEIGHTS", str(other))
+    assert cli_main(args) == 1
+    assert cli_main([*args, "--weights", str(fill_rule_weights)]) == 0
+    assert out.read_bytes() == before
+
+
+def test_overwrite_keeps_the_file_until_the_weights_load(
+    tmp_path: Path, images: Path, reference: Path, capsys
+) -> None:
+    out = tmp_path / "f.h5"
+    shutil.copy(reference, out)
+    before = out.read_bytes()
+    base = ["--images", str(images), "--overwrite", "--weights", str(tmp_path / "no.safetensors")]
+    assert cli_main([*base, "--output", str(out)]) == 2
+    assert "weights file not found" in capsys.readouterr().err
+    assert out.read_bytes() == before
+    # an output that is not .h5 is refused before anything: --overwrite cannot delete a photo
+    photo = images / "lund.jpg"
+    size = photo.stat().st_size
+    for bad in (photo, tmp_path / "noext"):
+        assert cli_main([*base, "--output", str(bad)]) == 1
+        assert "must be an HDF5 file path ending in .h5" in capsys.readouterr().err
+    assert photo.stat().st_size == size and not (tmp_path / "noext").exists()
+
+
+def test_a_symlinked_output_is_updated_through_the_link(
+    tmp_path: Path, images: Path, reference: Path, fill_rule_model, info
+) -> None:
+    real = tmp_path / "store" / "f.h5"
+    real.parent.mkdir()
+    run(CONF, images, real, image_list=["lund.jpg"], model=fill_rule_model, weights_info=info)
+    link = tmp_path / "link.h5"
+    link.symlink_to(real)
+    report = run(CONF, images, link, model=fill_rule_model, weights_info=info)
+    assert report.skipped == ["lund.jpg"] and len(report.extracted) == len(SOURCES) - 1
+    assert link.is_symlink() and list_names(real) == list_names(reference)

@@ -174,3 +174,51 @@ def test_writer_replaces_a_name_on_fold(tmp_path: Path) -> None:
     with h5py.File(out, "r") as fd:
         assert fd["a/x.jpg/image_size"][()].tolist() == [5, 6]
         assert dict(fd["a/x.jpg"].attrs) == {"source_size": 7, "source_mtime_ns": 8}
+
+
+def test_a_failed_write_keeps_the_journal(tmp_path: Path, monkeypatch) -> None:
+    """A disk fault while folding is an error, never "unreadable journal, redone" (data lost)."""
+    from megaloc_sfm import extract_io
+    from megaloc_sfm.extract_io import DescriptorWriter
+
+    out = tmp_path / "w.h5"
+    attrs = {"model": "megaloc", "preprocessing": "{}"}
+    names = [f"d0/img{i:03d}.jpg" for i in range(3)]
+    w = DescriptorWriter(out, attrs, fold_every=10**6)
+    w.open()
+    w.add(names, np.stack([_expected(x) for x in names]), np.zeros((3, 2)))
+    real = extract_io.write_entries
+
+    def disk_full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(extract_io, "write_entries", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        w.close()
+    assert len(list(journal_dir(out).glob("batch-*.npz"))) == 1  # kept for the next run
+    monkeypatch.setattr(extract_io, "write_entries", real)
+    w2 = DescriptorWriter(out, attrs)
+    assert w2.open() == set(names)
+    w2.close()
+    assert _check_consistent(out) == names
+
+
+def test_overwrite_waits_for_the_lock(tmp_path: Path) -> None:
+    """--overwrite deletes nothing while another run holds the file."""
+    from megaloc_sfm.extract_io import DescriptorWriter, FileBusyError
+
+    out = tmp_path / "w.h5"
+    attrs = {"model": "megaloc", "preprocessing": "{}"}
+    w = DescriptorWriter(out, attrs)
+    w.open()
+    w.add(["a.jpg"], _expected("img001.jpg")[None], np.zeros((1, 2)))
+    w.fold()
+    with pytest.raises(FileBusyError):
+        DescriptorWriter(out, {**attrs, "preprocessing": "{1}"}, overwrite=True).open()
+    assert read_descriptors(out)[0] == ["a.jpg"] and (journal_dir(out) / "lock").exists()
+    w.close()
+    w2 = DescriptorWriter(out, {**attrs, "preprocessing": "{1}"}, overwrite=True)
+    assert w2.open() == set()  # other settings: no refusal, the old entries gone
+    w2.add(["b.jpg"], _expected("img002.jpg")[None], np.zeros((1, 2)))
+    w2.close()
+    assert read_descriptors(out)[0] == ["b.jpg"]

@@ -168,3 +168,44 @@ def test_image_list_from_a_pipe(tmp_path: Path, data_dir: Path) -> None:
         list_images(tmp_path, tmp_path / "list.bin")
     with pytest.raises(ImageListError, match="image list not found"):
         list_images(tmp_path, tmp_path / "none.txt")
+
+
+def test_names_a_pairs_file_cannot_hold_are_refused(tmp_path: Path, data_dir: Path) -> None:
+    """A leading '#' reads as a comment in pairs files; non-UTF-8 bytes cannot be stored."""
+    import os
+
+    shutil.copy(data_dir / PHOTO, tmp_path / "ok.jpg")
+    shutil.copy(data_dir / PHOTO, tmp_path / "#1.jpg")
+    with pytest.raises(ImageListError, match=r"1 image name\(s\) .* start with '#'.*'#1\.jpg'"):
+        list_images(tmp_path)
+    (tmp_path / "#1.jpg").unlink()
+    latin1 = os.path.join(os.fsencode(tmp_path), b"caf\xe9.jpg")  # a Latin-1 file name
+    shutil.copy(data_dir / PHOTO, latin1)
+    with pytest.raises(ImageListError, match=r"not valid UTF-8.*caf\\udce9\.jpg"):
+        list_images(tmp_path)
+    os.unlink(latin1)
+    assert list_images(tmp_path) == ["ok.jpg"]
+
+
+def test_image_list_names_are_made_relative(tmp_path: Path, data_dir: Path) -> None:
+    root = tmp_path / "imgs"
+    (root / "x").mkdir(parents=True)
+    shutil.copy(data_dir / PHOTO, root / "x" / "1.jpg")
+    shutil.copy(data_dir / PHOTO, tmp_path / "outside.jpg")
+    # an absolute path inside the folder, and a path through "..", name the same image
+    assert list_images(root, [str(root / "x" / "1.jpg"), "x/../x/1.jpg"]) == ["x/1.jpg"]
+    for bad in (str(tmp_path / "outside.jpg"), "../outside.jpg"):
+        with pytest.raises(ImageListError, match=r"outside\.jpg.*(not under|outside) the image"):
+            list_images(root, [bad])
+
+
+def test_a_symlink_loop_is_searched_once(tmp_path: Path, data_dir: Path) -> None:
+    for n in ("a.jpg", "sub/b.jpg"):
+        (tmp_path / n).parent.mkdir(exist_ok=True)
+        shutil.copy(data_dir / PHOTO, tmp_path / n)
+    (tmp_path / "sub" / "loop").symlink_to("..")
+    elsewhere = tmp_path.parent / f"{tmp_path.name}-linked"
+    elsewhere.mkdir()
+    shutil.copy(data_dir / PHOTO, elsewhere / "c.jpg")
+    (tmp_path / "linked").symlink_to(elsewhere)  # a linked folder outside is still followed
+    assert list_images(tmp_path) == ["a.jpg", "linked/c.jpg", "sub/b.jpg"]

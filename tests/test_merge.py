@@ -121,6 +121,13 @@ def test_rank_skips_names_of_the_merged_file(sharded, tmp_path: Path, fill_rule_
     report = run(CONF, images, merged, model=fill_rule_model, weights_info=info, shard=(1, 2))
     assert report.extracted == [] and report.skipped == sorted(SOURCES)[1::2]
     assert report.output == shard_path(merged, 1, 2)
+    # --overwrite: the merged file's names no longer count, the shard is made anew
+    again = run(
+        CONF, images, merged, model=fill_rule_model, weights_info=info, shard=(1, 2),
+        overwrite=True,
+    )  # fmt: skip
+    assert again.extracted == sorted(SOURCES)[1::2] and again.skipped == []
+    assert list_names(shard_path(merged, 1, 2)) == sorted(SOURCES)[1::2]
 
 
 def test_merge_refusals(sharded, tmp_path: Path) -> None:
@@ -184,4 +191,33 @@ def test_merge_refuses_a_folder_output(sharded, tmp_path: Path) -> None:
     for target in (folder, f"{tmp_path}/new/"):
         with pytest.raises(MergeError, match="not a folder"):
             merge(None, inputs, target, overwrite=True)
+    # only .h5/.hdf5 outputs: --overwrite cannot replace a file given by mistake
+    with pytest.raises(MergeError, match=r"ending in \.h5"):
+        merge(None, inputs, folder / "notes.txt", overwrite=True)
     assert os.listdir(folder) == ["notes.txt"] and not (tmp_path / "new").exists()
+    # a missing parent folder is created
+    made = merge(None, inputs, tmp_path / "new" / "deeper" / "m.h5")
+    assert len(list_names(made)) == len(SOURCES)
+
+
+def test_merge_refuses_an_incomplete_explicit_shard_set(sharded, tmp_path: Path, capsys) -> None:
+    _, out, _, _ = sharded
+    target = tmp_path / "m.h5"
+    assert merge_cli(["--output", str(target), str(shard_path(out, 0, 2))]) == 1
+    err = capsys.readouterr().err
+    assert "incomplete shard set" in err and "rank(s) 1 missing" in err
+    assert not target.exists()
+    # completing an existing output with one re-run shard stays allowed
+    merge(None, [shard_path(out, 0, 2), shard_path(out, 1, 2)], target)
+    assert len(list_names(merge(None, [shard_path(out, 1, 2)], target))) == len(SOURCES)
+    # the folder check comes before the shard search (which would name the folder's stem)
+    assert merge_cli(["--output", f"{tmp_path}/"]) == 1
+    assert "not a folder" in capsys.readouterr().err
+
+
+def test_merge_inputs_may_surround_options(sharded, tmp_path: Path) -> None:
+    _, out, _, _ = sharded
+    target = tmp_path / "m.h5"
+    argv = [str(shard_path(out, 0, 2)), "--output", str(target), str(shard_path(out, 1, 2))]
+    assert merge_cli([*argv, "--atol", "1e-4"]) == 0
+    assert len(list_names(target)) == len(SOURCES)

@@ -263,6 +263,12 @@ def test_identical_photos_retrieve_each_other_first(tmp_path, data_dir, fill_rul
     assert read_pairs(out2) == read_pairs(out)
     assert len(list((viz / "rows").glob("*.png"))) == 5  # one row per query (5 readable)
     assert (viz / "pair_matrix.png").is_file()
+    # a query list naming the unreadable image: the others still get their pairs
+    qlist = tmp_path / "queries.txt"
+    qlist.write_text(f"broken.jpg\ncopy_of_second.jpg\n{photos[0].name}\n")
+    out3 = tmp_path / "pairs3.txt"
+    assert cli([*again[:5], str(out3), *again[6:], "--query-list", str(qlist)]) == 1
+    assert {a for a, _ in read_pairs(out3)} == {"copy_of_second.jpg", photos[0].name}
 
 
 def test_faiss_ivf_larger_than_database_is_a_one_line_error(scene, capsys):
@@ -341,3 +347,52 @@ def test_every_option_has_a_help_text():
 
     missing = [a.option_strings for a in build_parser()._actions if not a.help]
     assert missing == []
+
+
+def test_descriptor_files_of_other_models_are_refused(scene, capsys):
+    tmp, _, _, h5 = scene
+    other = write_h5(tmp / "netvlad.h5", {"zz/other.jpg": unit(1, dim=16)[0]})
+    smaller_first = write_h5(tmp / "first.h5", {"aa/first.jpg": unit(1, dim=16)[0]})
+    out = tmp / "p.txt"
+    for argv in (
+        ["--descriptors", str(h5), "--db-descriptors", str(smaller_first), str(h5)],
+        ["--descriptors", str(h5), "--db-descriptors", str(h5), str(other)],
+        ["--descriptors", str(other), "--db-descriptors", str(h5)],
+    ):
+        assert cli([*argv, "--num", "2", "--output", str(out)]) == 1
+        err = capsys.readouterr().err
+        assert "has shape (" in err or "different models" in err, err
+        assert "Traceback" not in err
+    assert not out.exists()
+    # files that record different weights are not compared
+    import h5py
+
+    copy = tmp / "copy.h5"
+    shutil.copy(h5, copy)
+    for path, sha in ((h5, "aa" * 32), (copy, "bb" * 32)):
+        with h5py.File(path, "a") as fd:
+            fd.attrs.update(model="megaloc", weights_sha256=sha)
+    assert cli(["--descriptors", str(h5), "--db-descriptors", str(copy), "--num", "2"]) == 1
+    assert "were made with different weights" in capsys.readouterr().err
+
+
+def test_several_query_files_are_one_collection(scene):
+    tmp, names, x, h5 = scene
+    a = write_h5(tmp / "a.h5", dict(zip(names[:5], x[:5], strict=True)))
+    b = write_h5(tmp / "b.h5", dict(zip(names[5:], x[5:], strict=True)))
+    out, ref = tmp / "ab.txt", tmp / "ref.txt"
+    assert cli(["--descriptors", str(a), str(b), "--num", "3", "--output", str(out)]) == 0
+    assert cli(["--descriptors", str(h5), "--num", "3", "--output", str(ref)]) == 0
+    assert read_pairs(out) == read_pairs(ref)
+
+
+def test_visualize_without_images_is_refused_before_writing(scene, capsys):
+    tmp, _, _, h5 = scene
+    out = tmp / "p.txt"
+    argv = ["--descriptors", str(h5), "--num", "2", "--output", str(out)]
+    assert cli([*argv, "--visualize", str(tmp / "viz")]) == 1
+    assert "--visualize needs --images" in capsys.readouterr().err
+    assert not out.exists()
+    assert cli([*argv, "--min-score", "nan"]) == 1
+    assert "min_score must be a finite number" in capsys.readouterr().err
+    assert not out.exists()

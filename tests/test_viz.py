@@ -291,3 +291,11 @@ def test_viz_cli_rows_and_matrix(tmp_path: Path, data_dir: Path, capsys) -> None
         )
         assert code == 1 and f"{bad[0]} must be at least 1" in capsys.readouterr().err
         assert not out_bad.exists()
+    # --overwrite of a rows folder leaves no picture of the earlier run; files vs folders
+    argv = ["rows", "--images", str(root), "--descriptors", str(h5), "--output", str(out)]
+    assert main([*argv, "--num-queries", "1", "--overwrite"]) == 0
+    assert len(list(out.glob("*.png"))) == 1
+    assert main(["matrix", "--pairs", str(pairs), "--output", str(out), "--overwrite"]) == 1
+    assert "must be a PNG file path, not a folder" in capsys.readouterr().err
+    assert main([*argv[:-1], str(tmp_path / "m.png"), "--overwrite"]) == 1
+    assert "must be a folder for the pictures, not a file" in capsys.readouterr().err

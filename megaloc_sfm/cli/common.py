@@ -51,9 +51,13 @@ def run(
     """Parse ``argv``, set up logging and call ``body(args)``.
 
     A :class:`UserError` is printed as one line on stderr and becomes the exit
-    status (``exit_code``, 2 for weights problems); Ctrl-C exits 130.
+    status (``exit_code``, 2 for weights problems); Ctrl-C exits 130; an OSError
+    (a path that cannot be written, a full disk) is printed as one line, exit 1.
     """
-    args = parser.parse_args(argv)
+    try:  # positional lists may be split by options (``a.h5 --atol 1e-4 b.h5``, overrides)
+        args = parser.parse_intermixed_args(argv)
+    except TypeError:  # parsers with sub-commands cannot be parsed intermixed
+        args = parser.parse_args(argv)
     setup_logging(getattr(args, "verbose", False))
     try:
         code = body(args)
@@ -63,4 +67,13 @@ def run(
     except KeyboardInterrupt:
         print(f"{parser.prog}: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130
+    except OSError as err:  # a file system fault: a folder that cannot be written, disk full
+        logging.getLogger(__name__).debug("traceback of the error below", exc_info=True)
+        where = f" ({err.filename})" if err.filename else ""
+        print(
+            f"{parser.prog}: error: {err.strerror or err}{where}; check that the path exists "
+            "and can be written, and that the disk has room (--verbose shows the traceback)",
+            file=sys.stderr,
+        )
+        return 1
     return int(code or 0)

@@ -32,10 +32,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _body(args: argparse.Namespace) -> int:
+    from ..extract_env import check_output
     from ..io.h5 import list_names
     from ..merge import find_shards
     from ..merge import main as merge
 
+    check_output(args.output)  # before looking for shards named after it
     inputs = args.inputs or find_shards(args.output)
     out = merge({"atol": args.atol}, inputs, args.output, overwrite=args.overwrite)
     print(f"{out}: {len(list_names(out))} descriptors from {len(inputs)} file(s)")

@@ -31,8 +31,10 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--image-list", type=Path, help="restrict --images to the names in this file")
     src.add_argument(
         "--descriptors",
-        help="query descriptors (hloc HDF5). With --images: completed there; default "
-        "global-feats-<preset>.h5 next to --output. A folder means that default name in it",
+        nargs="+",
+        help="query descriptors (hloc HDF5; several files, e.g. torchrun shards, are read as "
+        "one). With --images: one file, completed there; default global-feats-<preset>.h5 "
+        "next to --output. A folder means that default name in it",
     )
     src.add_argument(
         "--output",
@@ -124,8 +126,8 @@ def _preset(args: argparse.Namespace) -> str:
 
 def _extract(
     args: argparse.Namespace, descriptors: Path, names: list[str]
-) -> tuple[list[str], int]:
-    """Complete ``descriptors`` with ``names`` of ``--images``; (usable names, failures).
+) -> tuple[list[str], list[str]]:
+    """Complete ``descriptors`` with ``names`` of ``--images``; (usable names, unreadable ones).
 
     ``names`` were listed once already: an --image-list that is a pipe cannot be read twice.
     """
@@ -138,29 +140,32 @@ def _extract(
     report = extract_run(conf, args.images, descriptors, image_list=names, weights=args.weights)
     if report.failed:
         logger.error("%d image(s) could not be read and get no pairs", len(report.failed))
-    return [n for n in names if n not in report.failed], len(report.failed)
+    return [n for n in names if n not in report.failed], sorted(report.failed)
 
 
 def _visualize(args: argparse.Namespace, pairs_path: Path, descriptors: Path | None) -> None:
     """Hook to megaloc_sfm.viz: retrieval rows for a sample of queries and the pair matrix."""
-    if args.images is None:
-        raise UserError("--visualize needs --images (the pictures to draw)")
     from .. import viz
 
     written = viz.visualize_pairs(pairs_path, args.images, args.visualize, descriptors=descriptors)
     logger.info("Drew %d picture(s) in %s", len(written), args.visualize)
 
 
-def _descriptor_path(args: argparse.Namespace) -> Path | None:
+def _descriptor_path(args: argparse.Namespace) -> list[Path] | None:
     """--descriptors; a folder (existing or ending with /) holds the preset's default file."""
     if args.descriptors is None:
         return None
-    if args.images is None and not Path(args.descriptors).is_dir():
-        return Path(args.descriptors)
+    if args.images is not None and len(args.descriptors) > 1:
+        raise UserError(
+            "--descriptors takes one file with --images (the missing descriptors are written "
+            "there); several files are for reading only, without --images"
+        )
+    if args.images is None and not any(Path(d).is_dir() for d in args.descriptors):
+        return [Path(d) for d in args.descriptors]
     from ..extract import get_conf
 
     default = f"{get_conf(_preset(args))['output']}.h5"
-    return stage.resolve_output(args.descriptors, default, "descriptor file")
+    return [stage.resolve_output(d, default, "descriptor file") for d in args.descriptors]
 
 
 def body(args: argparse.Namespace) -> int:
@@ -168,8 +173,11 @@ def body(args: argparse.Namespace) -> int:
         raise UserError("give --images DIR (extracts what is missing) or --descriptors FILE.h5")
     if args.image_list is not None and args.images is None:
         raise UserError("--image-list needs --images")
+    if args.visualize is not None and args.images is None:
+        raise UserError("--visualize needs --images (the pictures to draw)")
     conf = _pairs_conf(args)
-    descriptors = _descriptor_path(args)
+    paths = _descriptor_path(args)
+    descriptors = paths[0] if paths else None
     if args.output is None:
         base = descriptors.parent if descriptors is not None else Path.cwd()
         output = base / stage.output_name(conf)
@@ -178,7 +186,7 @@ def body(args: argparse.Namespace) -> int:
     if output.exists() and not args.overwrite:
         raise UserError(f"pairs file {output} exists; pass --overwrite or another --output")
     retrieval = int(conf["num"]) > 0  # else sequential pairs only: names, no descriptors
-    pool, failed = None, 0
+    pool, failed = None, []
     if args.images is not None:
         from ..io.images import list_images
 
@@ -190,6 +198,7 @@ def body(args: argparse.Namespace) -> int:
         if retrieval:
             descriptors.parent.mkdir(parents=True, exist_ok=True)
             pool, failed = _extract(args, descriptors, names)
+            paths = [descriptors]
         else:
             queries = stage._select(
                 names, args.query_prefix, args.query_list, "query", str(args.images)
@@ -197,7 +206,7 @@ def body(args: argparse.Namespace) -> int:
             ret = stage.names_only(queries)
     if retrieval or args.images is None:
         ret = stage.retrieve(
-            conf, descriptors, query_pool=pool, query_prefix=args.query_prefix,
+            conf, paths, query_pool=pool, unreadable=failed, query_prefix=args.query_prefix,
             query_list=args.query_list, db_prefix=args.db_prefix, db_list=args.db_list,
             db_model=args.db_model, db_descriptors=args.db_descriptors,
         )  # fmt: skip
@@ -211,7 +220,7 @@ def body(args: argparse.Namespace) -> int:
     write_pairs(output, pairs, overwrite=args.overwrite, check=False)
     logger.info("Wrote %d pairs for %d query(s) to %s", len(pairs), len(ret.query_names), output)
     if args.visualize is not None:
-        _visualize(args, output, descriptors if descriptors and descriptors.exists() else None)
+        _visualize(args, output, descriptors if descriptors and descriptors.is_file() else None)
     return 1 if failed else 0
 
 

@@ -66,9 +66,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _free(path: Path, overwrite: bool) -> None:
+def _free(path: Path, overwrite: bool, folder: bool) -> None:
+    """Refuse an existing output unless ``overwrite``; a picture folder is then emptied of PNGs.
+
+    ``folder``: the output is a folder of pictures (rows), else one PNG file.
+    """
+    if folder and path.is_file():
+        raise VizError(f"--output must be a folder for the pictures, not a file: {path}")
+    if not folder and path.is_dir():
+        raise VizError(f"--output must be a PNG file path, not a folder: {path}")
     if path.exists() and not overwrite and (path.is_file() or any(path.iterdir())):
         raise VizError(f"{path} already exists; pass --overwrite to replace it")
+    if folder and path.is_dir():  # --overwrite: no stale picture may pass for this run's
+        for old in path.glob("*.png"):
+            old.unlink()
 
 
 def _rows_from_descriptors(args: argparse.Namespace) -> list[Path]:
@@ -115,7 +126,7 @@ def _body(args: argparse.Namespace) -> int:
         ):
             if value < low:
                 raise VizError(f"{option} must be at least {low}, got {value}")
-    _free(args.output, args.overwrite)
+    _free(args.output, args.overwrite, folder=args.what == "rows")
     if args.what == "rows":
         if args.pairs is not None:
             written = viz.save_pair_rows(

@@ -37,7 +37,8 @@ def _open(path: Path) -> h5py.File:
         return h5py.File(str(path), "r", libver="latest")
     except OSError as err:
         raise DescriptorFileError(
-            f"cannot read descriptor file {path} ({err}); delete it or pass another --descriptors"
+            f"cannot read descriptor file {path} ({err}): it is not a readable HDF5 file "
+            "(truncated, or another format); recreate it or give another file"
         ) from err
 
 
@@ -120,10 +121,25 @@ def read_descriptors(
                 # low-level open + read into the output row (no intermediate array)
                 ds = h5py.h5d.open(fd.id, f"{wanted[i]}/{key}".encode())
                 if out is None:
-                    out = np.empty((len(wanted), ds.shape[-1]), np.float32)
+                    out = np.empty((len(wanted), ds.shape[-1] if ds.shape else 0), np.float32)
+                if ds.shape != out.shape[1:]:  # reading into the row would overrun it
+                    raise DescriptorFileError(
+                        _shape_message(f, wanted[i], key, ds.shape, out.shape[1:], files)
+                    )
                 ds.read(h5py.h5s.ALL, h5py.h5s.ALL, out[i])
     assert out is not None
     return wanted, out
+
+
+def _shape_message(
+    path: Path, name: str, key: str, shape: tuple, expected: tuple, files: Sequence[Path]
+) -> str:
+    where = "these files" if len(files) > 1 else "this file"
+    return (
+        f"{path}: {name}/{key} has shape {tuple(shape)}, but the descriptors read before it "
+        f"from {where} have shape {tuple(expected)}; descriptors of one collection must come "
+        "from one model (e.g. all MegaLoc, 8448-d). Leave out the file of the other model."
+    )
 
 
 # --- writers -------------------------------------------------------------------------------------
@@ -196,7 +212,11 @@ def read_entries(
         for i, n in enumerate(names):
             vec = fd[n][key][()]
             if desc is None:
-                desc = np.empty((len(names), vec.shape[-1]), vec.dtype)
+                desc = np.empty((len(names), vec.shape[-1] if vec.shape else 0), vec.dtype)
+            if vec.shape != desc.shape[1:]:
+                raise DescriptorFileError(
+                    _shape_message(Path(path), n, key, vec.shape, desc.shape[1:], [Path(path)])
+                )
             desc[i] = vec
             if "image_size" in fd[n]:
                 sizes[i] = fd[n]["image_size"][()]

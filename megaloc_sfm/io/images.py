@@ -17,6 +17,7 @@ same either way.
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -27,6 +28,8 @@ from ..errors import UserError
 
 IMAGE_EXTENSIONS: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 _SHOWN = 20
+
+logger = logging.getLogger(__name__)
 
 
 class ImageListError(UserError, ValueError):
@@ -43,17 +46,66 @@ def _show(names: Sequence[str]) -> str:
 
 
 def check_names(names: Sequence[str], where: str) -> None:
-    """Refuse names that contain whitespace (pairs files are split on spaces).
+    """Refuse names that a pairs file cannot hold, before any work.
 
-    Raises ImageListError listing every offending name.
+    Whitespace (pairs files are split on spaces), a leading ``#`` (read as a
+    comment line by COLMAP and hloc) and bytes that are not UTF-8 (HDF5 group
+    names and pairs files are UTF-8 text). Raises ImageListError listing every
+    offending name.
     """
-    bad = [n for n in names if any(c.isspace() for c in n)]
-    if bad:
+    spaced = [n for n in names if any(c.isspace() for c in n)]
+    if spaced:
         raise ImageListError(
-            f"{len(bad)} image name(s) in {where} contain whitespace, which hloc and COLMAP "
-            f"pairs files cannot hold: {_show(bad)}. Rename these files (e.g. replace spaces "
+            f"{len(spaced)} image name(s) in {where} contain whitespace, which hloc and COLMAP "
+            f"pairs files cannot hold: {_show(spaced)}. Rename these files (e.g. replace spaces "
             "with '_') or leave them out with --image-list."
         )
+    hashed = [n for n in names if n.startswith("#")]
+    if hashed:
+        raise ImageListError(
+            f"{len(hashed)} image name(s) in {where} start with '#', which COLMAP and hloc read "
+            f"as a comment line in pairs files: {_show(hashed)}. Rename them or move them into "
+            "a sub-folder, or leave them out with --image-list."
+        )
+    undecodable = [n for n in names if not _is_utf8(n)]
+    if undecodable:
+        raise ImageListError(
+            f"{len(undecodable)} image name(s) in {where} are not valid UTF-8 (file names in "
+            f"another encoding): {_show(undecodable)}. Rename them (e.g. with convmv) or leave "
+            "them out with --image-list."
+        )
+
+
+def _is_utf8(name: str) -> bool:
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:  # undecodable bytes of the file system, as surrogate escapes
+        return False
+    return True
+
+
+def _relative_name(raw: str, root: Path, where: str) -> str:
+    """A listed name as a posix path relative to ``root`` (absolute paths inside it allowed)."""
+    p = Path(raw)
+    if p.is_absolute():
+        for base in (root.absolute(), root.resolve()):
+            try:
+                p = p.relative_to(base)
+                break
+            except ValueError:
+                continue
+        else:
+            raise ImageListError(
+                f"{where} names {raw}, which is not under the image folder {root}; list names "
+                "relative to the folder (or absolute paths inside it)"
+            )
+    name = os.path.normpath(p.as_posix()).replace(os.sep, "/")
+    if name == ".." or name.startswith("../"):
+        raise ImageListError(
+            f"{where} names {raw}, which is outside the image folder {root}; list names "
+            "relative to the folder"
+        )
+    return name
 
 
 def _is_image(name: str) -> bool:
@@ -106,7 +158,7 @@ def list_images(
             if isinstance(image_list, str | Path)
             else [str(n).strip() for n in image_list]
         )
-        names = sorted({Path(n).as_posix().removeprefix("./") for n in raw})
+        names = sorted({_relative_name(n, root, where) for n in raw})
         check_names(names, where)
         missing = [n for n in names if not (root / n).is_file()]
         if missing:
@@ -117,8 +169,17 @@ def list_images(
             raise ImageListError(f"the image list {where} names no image")
         return names
     names = []
+    seen = {os.path.realpath(root)}  # a symlink back up the tree would loop
     for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
-        dirnames.sort()
+        keep = []
+        for d in sorted(dirnames):
+            real = os.path.realpath(os.path.join(dirpath, d))
+            if real in seen:
+                logger.warning("skipping %s: a link to a folder already searched", Path(dirpath, d))
+            else:
+                seen.add(real)
+                keep.append(d)
+        dirnames[:] = keep
         rel = Path(dirpath).relative_to(root)
         for f in filenames:
             if _is_image(f):
