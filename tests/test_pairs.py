@@ -396,3 +396,14 @@ def test_visualize_without_images_is_refused_before_writing(scene, capsys):
     assert cli([*argv, "--min-score", "nan"]) == 1
     assert "min_score must be a finite number" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_repeated_set_keeps_every_override(scene, capsys):
+    tmp, names, x, h5 = scene
+    out = tmp / "p.txt"
+    argv = ["--descriptors", str(h5), "--num", "3", "--output", str(out)]
+    assert cli([*argv, "--set", "num=2", "--set", "unique=false"]) == 0
+    assert read_pairs(out) == expected(x, x, names, names, 2)
+    out.unlink()
+    assert cli([*argv, "--set", "num=2", "--set", "bogus=1"]) == 1
+    assert "bogus" in capsys.readouterr().err and not out.exists()

@@ -90,7 +90,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     eng.add_argument("--memory-budget", type=float, default=512, help="MB per score block")
     eng.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="pairs conf overrides")
+    p.add_argument(
+        "--set",
+        nargs="*",
+        action="extend",
+        default=[],
+        metavar="KEY=VALUE",
+        help="pairs conf overrides (repeatable)",
+    )
     p.add_argument(
         "--visualize",
         type=Path,
