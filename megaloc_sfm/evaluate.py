@@ -23,7 +23,6 @@ from typing import Any
 import numpy as np
 
 from .config import merge_conf
-from .errors import UserError
 from .recall import EvaluationError, first_positive_rank, recall_at_n, split_recall_ns
 
 logger = logging.getLogger(__name__)
@@ -66,17 +65,6 @@ def cache_path(cache_dir: Path, image_dir: Path, preset: str, weights_key: str) 
     return cache_dir / f"{stem or 'images'}-{preset}-{digest}.h5"
 
 
-def _cached_names(path: Path) -> set[str]:
-    from .io.h5 import list_names
-
-    if not path.is_file():
-        return set()
-    try:
-        return set(list_names(path))
-    except UserError:
-        return set()
-
-
 def describe(
     conf: Mapping[str, Any],
     sets: Sequence[tuple[Path, list[str]]],
@@ -88,7 +76,8 @@ def describe(
     """Descriptors of each ``(image_dir, names)`` set, extracted once into ``cache_dir``.
 
     Images whose extraction fails are dropped with a warning. The model is
-    loaded only when some descriptor is missing from the cache.
+    loaded only when some descriptor is missing from the cache, or an image
+    changed since it was cached (size or modification time).
 
     Returns:
         per set ``(names_kept, float32 [N, D])``.
@@ -104,7 +93,7 @@ def describe(
     out = []
     for image_dir, names in sets:
         h5 = cache_path(cache_dir, image_dir, preset, weights_key)
-        missing = set(names) - _cached_names(h5)
+        missing = extract.pending(h5, image_dir, names)  # also images changed since
         failed: dict[str, str] = {}
         if missing:
             if model is None:

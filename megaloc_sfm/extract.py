@@ -71,6 +71,7 @@ __all__ = [
     "default_conf",
     "get_conf",
     "main",
+    "pending",
     "preprocess",
     "run",
     "target_size",
@@ -177,7 +178,7 @@ def run(
         precheck(out, cheap)
         if world > 1:
             precheck(output, cheap)
-        if model is None and _complete(out, output if world > 1 else None, names, current):
+        if model is None and not pending(out, image_dir, names, output if world > 1 else None):
             return _nothing_to_do(conf, out, names, weights)
     if model is None:
         from .weights import load_megaloc
@@ -240,24 +241,30 @@ def _plan(
     return changed, skipped, todo
 
 
-def _complete(
-    out: Path, merged: Path | None, names: Sequence[str], current: Mapping[str, tuple[int, int]]
-) -> bool:
-    """Whether ``out`` (and an earlier ``merged`` file) already hold every name, unchanged.
+def pending(
+    output: str | Path,
+    image_dir: str | Path,
+    names: Sequence[str],
+    merged: str | Path | None = None,
+) -> list[str]:
+    """The ``names`` that a run into ``output`` would extract: missing, or changed since.
 
-    Read without the model or a lock; a journal left by an interrupted run means "no"
-    (it must be folded by a writer).
+    Read without the model or a lock (files written meanwhile are not seen); a journal
+    left by an interrupted run, or a file that cannot be read, gives every name. With
+    ``merged`` (a torchrun rank's earlier merged file), its names count as done too.
     """
-    if not out.is_file() or journal_dir(out).exists():
-        return False
+    output, image_dir = Path(output), Path(image_dir)
+    if not output.is_file() or journal_dir(output).exists():
+        return list(names)
     try:
-        done, recorded = set(list_names(out)), read_fingerprints(out)
-        if merged is not None and merged.is_file():
+        done, recorded = set(list_names(output)), read_fingerprints(output)
+        if merged is not None and Path(merged).is_file():
             done |= set(list_names(merged))
             recorded = {**read_fingerprints(merged), **recorded}
     except DescriptorFileError:
-        return False  # the writer reports it
-    return not _plan(names, done, recorded, current)[2]
+        return list(names)  # the writer reports it
+    current = {n: fingerprint(image_dir / n) for n in names}
+    return _plan(names, done, recorded, current)[2]
 
 
 def _nothing_to_do(

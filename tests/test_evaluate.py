@@ -22,6 +22,7 @@ from megaloc_sfm.ground_truth import (
     read_ground_truth_file,
     utm_zone,
 )
+from megaloc_sfm.io.h5 import read_descriptors
 from megaloc_sfm.recall import (
     EvaluationError,
     first_positive_rank,
@@ -276,6 +277,13 @@ def test_corridor_end_to_end_cli(
     assert [c.stat().st_mtime_ns for c in cache] == mtimes
     assert json.loads(out.read_text())["recall"] == res["recall"]
     assert sorted(pred.glob("*.png")) == pictures[:2]
+    # a query photo replaced under the same name is described again, not taken from the cache
+    qcache = next(c for c in cache if c.name.startswith("query"))
+    before = read_descriptors(qcache, ["0000001.jpg"])[1]
+    shutil.copy(corridor / "query" / "0000100.jpg", q_dir / "0000001.jpg")
+    assert main([*argv, "--overwrite"]) == 0
+    after = read_descriptors(qcache, ["0000001.jpg"])[1]
+    assert float(before[0] @ after[0]) < 0.9999
     # a folder as --output is refused before any work
     folder = [(str(tmp_path) if a == str(out) else a) for a in argv]
     assert main([*folder, "--overwrite"]) == 1
