@@ -239,6 +239,9 @@ def retrieve(
     conf = get_conf(conf)
     # a device this machine lacks is refused before any file is read
     device = pick_device(conf["device"]) if conf["index"] == "torch" else None
+    if device is None and conf["device"] not in ("auto", "cpu"):
+        logger.warning("--index faiss runs on the CPU (faiss-cpu): --device %s is not used",
+                       conf["device"])  # fmt: skip
     qfiles = _paths(descriptors)
     dfiles = qfiles if db_descriptors is None else _paths(db_descriptors)
     qwhere = ", ".join(map(str, qfiles))
