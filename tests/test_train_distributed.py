@@ -27,7 +27,9 @@ SCRIPT = textwrap.dedent(
         p.grad = torch.full_like(p, float(info.rank + 1)) * torch.arange(p.numel()).view_as(p)
     d.average_gradients(params, bucket=10)  # several buckets, one tensor larger than a bucket
     mean = d.reduce_mean(float(info.rank), torch.device("cpu"))
-    out = {"rank": info.rank, "world": info.world_size, "mean": mean,
+    # the logged loss and per-dataset losses: every value averaged over the ranks
+    means = d.reduce_means([float(info.rank), 10.0 * info.rank + 1.0], torch.device("cpu"))
+    out = {"rank": info.rank, "world": info.world_size, "mean": mean, "means": means,
            "values": [p.detach().flatten().tolist() for p in params],
            "grads": [p.grad.flatten().tolist() for p in params]}
     json.dump(out, open(sys.argv[1] + f"/rank{info.rank}.json", "w"))
@@ -61,6 +63,7 @@ def test_gloo_two_ranks_average_gradients(tmp_path):
     r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
     assert (r0["world"], r1["world"]) == (2, 2)
     assert r0["mean"] == r1["mean"] == 0.5
+    assert r0["means"] == r1["means"] == [0.5, 6.0]
     assert r0["values"] == r1["values"]  # rank 0's parameters everywhere
     for g0, g1 in zip(r0["grads"], r1["grads"], strict=True):
         assert g0 == g1
@@ -78,3 +81,4 @@ def test_single_process_helpers_are_no_ops(monkeypatch):
     dist_helpers.average_gradients([p])
     assert p.grad.tolist() == [2.0, 2.0, 2.0]
     assert dist_helpers.reduce_mean(3.0, torch.device("cpu")) == 3.0
+    assert dist_helpers.reduce_means([3.0, 4.0], torch.device("cpu")) == [3.0, 4.0]

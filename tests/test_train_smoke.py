@@ -31,7 +31,7 @@ def train_data(tmp_path_factory, data_dir: Path) -> dict[str, Path]:
         (val / "query" / name).write_bytes((data_dir / "corridor" / "query" / name).read_bytes())
         gt_lines.append(f"{name} {name}")
     (val / "ref").mkdir(parents=True, exist_ok=True)
-    for r in range(0, 60, 6):
+    for r in range(0, 60, 4):  # 15 database images: R@10 tells models apart
         name = f"{r:07d}.jpg"
         (val / "ref" / name).write_bytes((data_dir / "corridor" / "ref" / name).read_bytes())
     (val / "ground_truth.txt").write_text("# query positives\n" + "\n".join(gt_lines) + "\n")
@@ -89,8 +89,9 @@ def test_train_smoke_resume_and_reload(tmp_path, train_data, fill_rule_weights):
     assert {"loss/folders", "loss/colmap"} <= set(steps[0])
     val = [r["val"] for r in records if "val" in r]
     assert val and set(val[0]) == {"R@1", "R@5", "R@10"}
-    assert val[0]["R@10"] == 100.0  # 10 database images: every positive is in the top 10
-    assert 0 <= val[0]["R@1"] <= val[0]["R@5"] <= 100
+    assert 0 <= val[0]["R@1"] <= val[0]["R@5"] <= val[0]["R@10"] <= 100
+    best = [r["best"] for r in records if "best" in r]
+    assert best and best[-1]["metric"] == "R@1"
 
     start = load_file(str(fill_rule_weights))
     trained = load_file(str(out / "model.safetensors"))
@@ -123,10 +124,13 @@ def test_train_smoke_resume_and_reload(tmp_path, train_data, fill_rule_weights):
 
     # an existing run is never overwritten without --resume / --overwrite
     assert main(["--config", str(cfg), "--output", str(out)]) == 1
-    # resume: one more iteration, continuing from the saved step
+    # resume: one more iteration, continuing from the saved step (extending is a safe change)
     assert main(["--config", str(cfg), "--output", str(out), "--resume", "train.iterations=3"]) == 0
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records if "loss" in r] == [1, 2, 3]
+    resumed_conf = yaml.safe_load((out / "config.yaml").read_text())
+    assert resumed_conf["train"]["iterations"] == 3
+    assert resumed_conf["weights"] == merged["weights"]  # the starting weights record stays
     resumed = load_file(str(out / "model.safetensors"))
     assert not bool(
         (resumed["aggregator.linear.weight"] == trained["aggregator.linear.weight"]).all()

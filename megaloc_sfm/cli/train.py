@@ -7,7 +7,11 @@ Examples::
         --weights model.safetensors --output runs/x [--device cpu]
 
 ``key=value`` overrides use dots for nesting (``train.lr=2e-5``); the merged
-configuration is written to ``OUTPUT/config.yaml``.
+configuration is written to ``OUTPUT/config.yaml``. ``megaloc-train --output
+OUTPUT --resume`` continues a run with that saved configuration; options given
+with ``--resume`` must agree with it, except the few that are safe to change
+(``train.iterations`` to extend the run, workers, logging and saving intervals,
+``val.every``, ``val.batch_size``, ``--device``).
 """
 
 from __future__ import annotations
@@ -35,15 +39,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="TYPE:DIR, e.g. folders:/data/places (repeatable; replaces the config's "
         "datasets). Types: folders, gsv_cities, sf_xl, msls, colmap, posed",
     )
-    p.add_argument("--iterations", type=int, help="training iterations")
+    p.add_argument("--iterations", type=int, help="training iterations, at least 1")
     p.add_argument(
         "--places-per-batch", type=int, help="places per sub-batch, at least 2 (paper: 32)"
     )
-    p.add_argument("--image-size", type=int, help="training image side (paper: 224)")
-    p.add_argument("--lr", type=float, help="learning rate")
+    p.add_argument("--image-size", type=int, help="training image side, at least 126 (paper: 224)")
+    p.add_argument("--lr", type=float, help="learning rate, above 0")
     p.add_argument("--device", help="auto (default), cpu or cuda")
     p.add_argument("--val", help="validation set folder (query/, ref/, ground_truth.txt)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --output")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --output with its saved config.yaml (--output is enough; "
+        "other options must agree with it, except --iterations to extend the run, --device, "
+        "train.num_workers, train.log_every, train.save_every, val.every, val.batch_size)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --output")
     add_common_args(p, weights=True)
     return p

@@ -3,16 +3,26 @@
 A run folder holds::
 
     model.safetensors     all 189 MegaLoc tensors, published names (loads in megaloc-extract)
-    training_state.pt     step, optimizer, scheduler, RNG state, best validation score
-    config.yaml           the merged configuration of the run
+    training_state.pt     step, optimizer, scheduler, best validation score
+    config.yaml           the configuration of the run (--resume reads it)
     best/model.safetensors  the weights with the best validation recall (when validating)
     metrics.jsonl         one JSON line per logged step / validation
+
+``model.safetensors`` and ``training_state.pt`` are one pair: a save writes
+both to ``.tmp`` files first, then renames the model, then the state. Both
+carry the same ``save_id`` (the model in its safetensors metadata), so a kill
+between the two renames is detected on resume and finished (the complete
+``training_state.pt.tmp`` is the new state), and a model file that belongs to
+no state is refused.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
+import shutil
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -20,9 +30,15 @@ import torch
 
 from ..errors import UserError
 
+logger = logging.getLogger(__name__)
+
 MODEL_FILE = "model.safetensors"
 STATE_FILE = "training_state.pt"
 CONFIG_FILE = "config.yaml"
+METRICS_FILE = "metrics.jsonl"
+BEST_DIR = "best"
+TB_DIR = "tb"
+RUN_FILES = (MODEL_FILE, STATE_FILE, METRICS_FILE, CONFIG_FILE)
 
 
 class RunFolderError(UserError):
@@ -31,9 +47,18 @@ class RunFolderError(UserError):
 
 def check_run_dir(output: Path, resume: bool, overwrite: bool) -> None:
     """Refuse a non-empty ``output`` unless ``resume`` or ``overwrite``; creates nothing."""
+    if resume and overwrite:
+        raise RunFolderError(
+            "--resume continues the run in --output and --overwrite replaces it: pass only one"
+        )
     if resume:
-        if not (output / STATE_FILE).is_file():
-            raise RunFolderError(f"cannot resume: {output / STATE_FILE} not found")
+        for name in (STATE_FILE, MODEL_FILE, CONFIG_FILE):
+            pending = name == STATE_FILE and (output / f"{name}.tmp").is_file()
+            if not (output / name).is_file() and not pending:
+                raise RunFolderError(
+                    f"cannot resume: {output / name} not found (no checkpoint was saved in "
+                    f"{output}); start the run again without --resume"
+                )
         return
     if output.exists() and not output.is_dir():
         raise RunFolderError(f"output {output} exists and is not a folder")
@@ -44,44 +69,172 @@ def check_run_dir(output: Path, resume: bool, overwrite: bool) -> None:
         )
 
 
-def prepare_run_dir(output: Path, resume: bool, overwrite: bool) -> None:
-    """Create ``output`` (checked by :func:`check_run_dir`); clear an overwritten run's files."""
+def prepare_run_dir(output: Path, resume: bool, overwrite: bool) -> bool:
+    """Create ``output`` (checked by :func:`check_run_dir`); clear an overwritten run's files.
+
+    Returns whether the folder was created here (so a failed start may remove it).
+    """
     check_run_dir(output, resume, overwrite)
     if resume:
-        return
+        return False
+    created = not output.exists()
     output.mkdir(parents=True, exist_ok=True)
-    import shutil
+    _remove_run_files(output)
+    return created
 
-    for name in (MODEL_FILE, STATE_FILE, "metrics.jsonl", CONFIG_FILE):
+
+def _remove_run_files(output: Path) -> None:
+    for name in RUN_FILES:
         (output / name).unlink(missing_ok=True)
-    shutil.rmtree(output / "best", ignore_errors=True)
+        (output / f"{name}.tmp").unlink(missing_ok=True)
+    for name in (BEST_DIR, TB_DIR):
+        shutil.rmtree(output / name, ignore_errors=True)
 
 
-def save_model(model: torch.nn.Module, path: Path) -> Path:
-    """The full state dict as .safetensors, float32, with the model's (published) names."""
-    from ..weights import save_weights
+def remove_failed_start(output: Path, created: bool) -> bool:
+    """After a fresh run failed: remove what it wrote, unless it saved a checkpoint.
+
+    A run with ``training_state.pt`` keeps everything (it can be resumed).
+    Returns whether anything was removed.
+    """
+    if (output / STATE_FILE).exists() or not output.is_dir():
+        return False
+    _remove_run_files(output)
+    if created and not any(output.iterdir()):
+        output.rmdir()
+    return True
+
+
+def _state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().float().contiguous().cpu() for k, v in model.state_dict().items()}
+
+
+def save_model(model: torch.nn.Module, path: Path, metadata: dict[str, Any] | None = None) -> Path:
+    """The full state dict as .safetensors (float32, the model's published names), written
+    atomically; ``metadata`` values are stored as text in the file's header."""
+    from safetensors.torch import save_file
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    return save_weights({k: v.float() for k, v in model.state_dict().items()}, path)
-
-
-def save_state(output: Path, state: dict[str, Any]) -> Path:
-    """Write ``training_state.pt`` atomically."""
-    path = output / STATE_FILE
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
+    meta = {str(k): str(v) for k, v in (metadata or {}).items()}
+    save_file(_state_dict(model), str(tmp), metadata=meta)
     os.replace(tmp, path)
     return path
 
 
-def load_state(output: Path) -> dict[str, Any]:
-    path = output / STATE_FILE
+def model_metadata(path: Path) -> dict[str, str]:
+    """The text metadata of a .safetensors header ({} when none or unreadable)."""
+    from safetensors import safe_open
+
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError) as err:
-        raise RunFolderError(f"cannot read {path}: {err}; restart without --resume") from err
+        with safe_open(str(path), "pt") as f:
+            return dict(f.metadata() or {})
+    except Exception:  # safetensors' own error type: a missing or damaged file
+        return {}
+
+
+def save_checkpoint(output: Path, model: torch.nn.Module, state: dict[str, Any]) -> None:
+    """Write ``model.safetensors`` and ``training_state.pt`` as one pair (see the module doc)."""
+    save_id = uuid.uuid4().hex
+    state = {**state, "save_id": save_id}
+    state_tmp = output / f"{STATE_FILE}.tmp"
+    torch.save(state, state_tmp)
+    save_model(model, output / MODEL_FILE, {"step": state["step"], "save_id": save_id})
+    os.replace(state_tmp, output / STATE_FILE)
+
+
+def _read_state(path: Path) -> dict[str, Any]:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # torch raises many kinds for a damaged pickle
+        raise RunFolderError(
+            f"cannot read {path}: {err}; the checkpoint is damaged, start a new run"
+        ) from err
+    if not isinstance(state, dict) or "step" not in state:
+        raise RunFolderError(f"{path} is not a megaloc-train state; start a new run")
+    return state
+
+
+def read_state(output: Path) -> dict[str, Any]:
+    """``training_state.pt`` as it is (no check against the model; see load_checkpoint)."""
+    return _read_state(output / STATE_FILE)
+
+
+def load_checkpoint(output: Path) -> dict[str, Any]:
+    """The training state of ``output``, checked to belong to its ``model.safetensors``.
+
+    Finishes a save that was killed between its two renames; raises RunFolderError when
+    the two files are from different saves.
+    """
+    path, tmp = output / STATE_FILE, output / f"{STATE_FILE}.tmp"
+    meta = model_metadata(output / MODEL_FILE)
+    state = _read_state(path) if path.is_file() else {"step": None}  # None: first save cut
+    model_id = meta.get("save_id")
+    if model_id is not None and state.get("save_id") != model_id:
+        pending = _read_state(tmp) if tmp.is_file() else None
+        if pending is None or pending.get("save_id") != model_id:
+            raise RunFolderError(
+                f"{output / MODEL_FILE} (iteration {meta.get('step', '?')}) and {path} "
+                f"(iteration {state['step'] if path.is_file() else 'missing'}) are not from "
+                "one save; put back the pair that was saved together, or start a new run"
+            )
+        logger.warning(
+            "finishing the checkpoint of iteration %s (the run stopped while saving it)",
+            pending["step"],
+        )
+        os.replace(tmp, path)
+        state = pending
+    elif model_id is None:
+        if not path.is_file():
+            raise RunFolderError(f"cannot resume: {path} not found; start a new run")
+        logger.warning(
+            "%s records no save id (an older version wrote it): cannot check that it goes with %s",
+            output / MODEL_FILE,
+            path,
+        )
+    tmp.unlink(missing_ok=True)
+    (output / f"{MODEL_FILE}.tmp").unlink(missing_ok=True)
+    return state
+
+
+def save_best(model: torch.nn.Module, output: Path, best: dict[str, Any]) -> Path:
+    """``best/model.safetensors``, its step, metric and value in its metadata."""
+    return save_model(model, output / BEST_DIR / MODEL_FILE, best)
+
+
+def read_best(output: Path) -> dict[str, Any] | None:
+    """The record of ``best/model.safetensors`` (step, metric, value) or None."""
+    meta = model_metadata(output / BEST_DIR / MODEL_FILE)
+    try:
+        return {"step": int(meta["step"]), "value": float(meta["value"]), "metric": meta["metric"]}
+    except (KeyError, ValueError):
+        return None
 
 
 def log_metrics(output: Path, record: dict[str, Any]) -> None:
-    with (output / "metrics.jsonl").open("a") as f:
+    with (output / METRICS_FILE).open("a") as f:
         f.write(json.dumps(record) + "\n")
+
+
+def truncate_metrics(output: Path, step: int) -> int:
+    """Drop the records of ``metrics.jsonl`` after ``step`` (a resumed run redoes them) and
+    any torn last line; returns how many lines were dropped."""
+    path = output / METRICS_FILE
+    if not path.is_file():
+        return 0
+    lines = path.read_text().splitlines()
+    kept = []
+    for line in lines:
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        at = record.get("step") if isinstance(record, dict) else None
+        if isinstance(at, int | float) and at <= step:
+            kept.append(line)
+    if len(kept) == len(lines):
+        return 0
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(f"{line}\n" for line in kept))
+    os.replace(tmp, path)
+    return len(lines) - len(kept)

@@ -91,11 +91,16 @@ def average_gradients(params: list[torch.nn.Parameter], bucket: int = 1 << 24) -
 
 def reduce_mean(value: float, device: torch.device) -> float:
     """Mean of a scalar over ranks (for logs)."""
+    return reduce_means([value], device)[0]
+
+
+def reduce_means(values: list[float], device: torch.device) -> list[float]:
+    """Means of several scalars over ranks, in one all-reduce (for logs)."""
     if not (dist.is_available() and dist.is_initialized()):
-        return value
-    t = torch.tensor([value], device=device, dtype=torch.float64)
+        return list(values)
+    t = torch.tensor(values, device=device, dtype=torch.float64)
     dist.all_reduce(t)
-    return float(t.item()) / dist.get_world_size()
+    return [float(v) / dist.get_world_size() for v in t.tolist()]
 
 
 def barrier() -> None:

@@ -5,6 +5,12 @@ images), computes the multi-similarity loss of each sub-batch and calls
 ``backward`` on it right away, so its activations are freed before the next
 sub-batch; the gradients accumulate, and one optimizer step follows. The
 gradient equals that of the summed loss ``L = L_1 + ... + L_n``.
+
+Reproducibility: the images of an iteration are a pure function of
+``(seed, iteration, source, rank)`` (see :mod:`.data`), and torch's random
+generators (RandAugment) are seeded from ``(seed, iteration, rank)`` at the
+start of each iteration, so a resumed run is bit-identical to an
+uninterrupted one on the CPU.
 """
 
 from __future__ import annotations
@@ -16,61 +22,25 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from .. import devices
-from ..config import merge_conf, save_yaml
+from ..config import save_yaml
 from . import checkpoint as ckpt
 from . import distributed as dist
+from .datasets.base import DatasetError
 from .losses import MultiSimilarity, make_labels
-from .validate import default_conf as val_default
+from .options import (  # noqa: F401 - re-exported: the stage's options live in options.py
+    check_batch_shape,
+    coerce_numbers,
+    default_conf,
+    effective_warmup,
+    lr_factor,
+    normalise,
+)
 
 logger = logging.getLogger(__name__)
-
-default_conf: dict[str, Any] = {
-    "seed": 0,
-    "device": "auto",  # auto | cpu | cuda
-    "weights": None,  # starting checkpoint; None: $MEGALOC_WEIGHTS or the hub
-    "datasets": [],  # list of {type: ..., root: ..., <options>}
-    "train": {
-        "iterations": 40000,
-        "places_per_batch": 32,
-        "images_per_place": 4,
-        "image_size": 224,
-        "trainable_blocks": 4,
-        "lr": 1e-5,
-        "weight_decay": 1e-4,
-        "warmup": 500,
-        "schedule": "cosine",  # cosine | linear | constant (after warm-up)
-        "min_lr_ratio": 0.1,
-        "grad_clip": None,  # max global gradient norm, None: no clipping
-        "precision": "bf16",  # bf16 autocast on GPU; fp32 on CPU always
-        "num_workers": None,  # None: one per available CPU, at most 4
-        "log_every": 10,
-        "save_every": 1000,
-    },
-    "loss": {"alpha": 1.0, "beta": 50.0, "base": 0.0, "epsilon": 0.1},
-    "augment": {"enabled": True, "ops": 3, "magnitude": 9.0},
-    "val": dict(val_default),
-}
-
-
-def lr_factor(step: int, conf: dict[str, Any]) -> float:
-    """Learning-rate multiplier at ``step``: linear warm-up, then the decay schedule."""
-    warm, total = conf["warmup"], max(conf["iterations"], 1)
-    if warm and step < warm:
-        return (step + 1) / warm
-    if conf["schedule"] == "constant":
-        return 1.0
-    progress = min(1.0, (step - warm) / max(total - warm, 1))
-    low = conf["min_lr_ratio"]
-    if conf["schedule"] == "linear":
-        return 1.0 - (1.0 - low) * progress
-    if conf["schedule"] == "cosine":
-        return low + (1.0 - low) * 0.5 * (1.0 + math.cos(math.pi * progress))
-    raise ckpt.RunFolderError(
-        f"train.schedule must be cosine, linear or constant: {conf['schedule']}"
-    )
 
 
 def accumulate_step(
@@ -91,49 +61,9 @@ def accumulate_step(
     return stats
 
 
-def coerce_numbers(conf: Any, default: Any, where: str = "conf") -> Any:
-    """Turn strings such as ``"1e-4"`` (YAML reads them as text) into floats where the default is
-    a number; raise ConfigError when that fails."""
-    from ..config import ConfigError
-
-    if isinstance(conf, dict) and isinstance(default, dict):
-        return {k: coerce_numbers(v, default.get(k), f"{where}.{k}") for k, v in conf.items()}
-    if isinstance(default, float) and isinstance(conf, str | int) and not isinstance(conf, bool):
-        try:
-            return float(conf)
-        except ValueError as err:
-            raise ConfigError(f"{where} must be a number, got {conf!r}") from err
-    if isinstance(default, int) and not isinstance(default, bool) and isinstance(conf, str):
-        try:
-            return int(conf)
-        except ValueError as err:
-            raise ConfigError(f"{where} must be an integer, got {conf!r}") from err
-    return conf
-
-
-def check_batch_shape(tc: dict[str, Any]) -> None:
-    """Refuse sub-batch shapes that leave the multi-similarity loss nothing to learn from:
-    fewer than 2 places has no negatives, fewer than 2 images per place no positives."""
-    from ..config import ConfigError
-
-    for key, option, what in (
-        ("places_per_batch", "--places-per-batch", "the negatives come from the other places"),
-        ("images_per_place", None, "the positives come from the other images of a place"),
-    ):
-        value = tc[key]
-        if isinstance(value, bool) or not isinstance(value, int) or value < 2:
-            named = f"{option} / train.{key}" if option else f"train.{key}"
-            raise ConfigError(
-                f"{named} must be an integer of at least 2, got {value!r}: {what} of a "
-                "sub-batch, so with fewer the loss is 0 and nothing is trained"
-            )
-    workers = tc["num_workers"]
-    if workers is not None and (
-        isinstance(workers, bool) or not isinstance(workers, int) or workers < 0
-    ):
-        raise ConfigError(
-            f"train.num_workers must be an integer >= 0 or null (one per CPU), got {workers!r}"
-        )
+def iteration_seed(seed: int, step: int, rank: int) -> int:
+    """The seed of torch's generators for iteration ``step`` (0-based) of ``rank``."""
+    return int(np.random.SeedSequence([seed, step, rank]).generate_state(1, np.uint64)[0])
 
 
 def make_optimizer(params: list[torch.nn.Parameter], lr: float, weight_decay: float):
@@ -155,26 +85,30 @@ def pick_device(name: str, local_rank: int) -> torch.device:
 def main(
     conf: dict[str, Any], output: str | Path, *, resume: bool = False, overwrite: bool = False
 ) -> Path:
-    """Train MegaLoc per ``conf`` (merged on :data:`default_conf`) into ``output``; return it."""
+    """Train MegaLoc per ``conf`` (merged on :data:`default_conf`) into ``output``; return it.
+
+    With ``resume``, the run's saved ``config.yaml`` is the configuration and ``conf``
+    may only change the options of :data:`.resume.SAFE_ON_RESUME`. Every option, dataset,
+    the validation set and the weights are checked before anything is written; a fresh
+    run that fails before its first checkpoint removes what it wrote.
+    """
     from ..weights import load_megaloc
     from .augment import TrainTransform
-    from .data import SubBatches, loader, resolve_workers
     from .datasets import build_sources
-    from .trainable import forward_train, set_trainable
+    from .resume import resume_conf
+    from .trainable import set_trainable
     from .validate import ValidationSet
 
-    conf = merge_conf(default_conf, conf)
-    conf = coerce_numbers(conf, default_conf)
-    if isinstance(conf["train"]["grad_clip"], str):
-        conf["train"]["grad_clip"] = float(conf["train"]["grad_clip"])
-    tc = conf["train"]
-    check_batch_shape(tc)
     output = Path(output)
+    if resume:
+        ckpt.check_run_dir(output, resume, overwrite)  # reads only
+    conf, changes = resume_conf(output, conf) if resume else (normalise(conf), {})
+    tc = conf["train"]
     device = pick_device(conf["device"], 0)
     info = dist.setup(device.type)
     if device.type == "cuda" and info.local_rank:
         device = pick_device("cuda", info.local_rank)
-    if info.is_main:
+    if info.is_main and not resume:
         ckpt.check_run_dir(output, resume, overwrite)
 
     sources = [
@@ -186,145 +120,243 @@ def main(
     for s in sources:
         s.check(P, K)
         logger.info("source %s: %d places", s.name, s.num_places)
-
     val = ValidationSet(conf["val"]) if conf["val"]["root"] and info.is_main else None
-    state = ckpt.load_state(output) if resume else None
-    start_weights = output / ckpt.MODEL_FILE if resume else conf["weights"]
-    model, winfo = load_megaloc(start_weights, device=device)
+
+    state, step, best = None, 0, None
+    if resume:
+        state = ckpt.load_checkpoint(output) if info.is_main else None
+        dist.barrier()  # rank 0 may finish a save that was cut short; the others read after
+        state = state or ckpt.read_state(output)
+        step = state["step"]
+        best = ckpt.read_best(output) or state.get("best")
+        if tc["iterations"] < step:
+            raise ckpt.RunFolderError(
+                f"--iterations / train.iterations {tc['iterations']} is below the {step} "
+                f"iterations the run in {output} has done; pass a larger value to extend it"
+            )
+        if tc["iterations"] == step:
+            logger.info(
+                "the run in %s is complete (%d iterations); pass a larger --iterations to "
+                "extend it",
+                output,
+                step,
+            )
+            dist.teardown()
+            return output
+    warm = effective_warmup(tc)
+    if warm != tc["warmup"]:
+        logger.warning(
+            "train.warmup %d is not shorter than the %d iterations: warming up over %d "
+            "iteration(s) instead, so that the run reaches train.lr",
+            tc["warmup"],
+            tc["iterations"],
+            warm,
+        )
+
+    model, winfo = load_megaloc(output / ckpt.MODEL_FILE if resume else conf["weights"], device)
     trained = set_trainable(model, tc["trainable_blocks"])
     params = [p for n, p in model.named_parameters() if p.requires_grad]
     dist.broadcast_parameters(params)
     opt = make_optimizer(params, tc["lr"], tc["weight_decay"])
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, tc))
-    step, best = 0, None
     if state is not None:
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        step, best = state["step"], state.get("best")
-        torch.set_rng_state(state["torch_rng"])
-    else:
-        torch.manual_seed(conf["seed"] * 1000 + info.rank)
-    if info.is_main:
-        ckpt.prepare_run_dir(output, resume, overwrite)
-        conf["weights"] = str(winfo.path) if not resume else conf["weights"]
-        save_yaml(conf, output / ckpt.CONFIG_FILE)
-    dist.barrier()
-    logger.info(
-        "training %d tensors (%.1fM values) from %s",
-        len(trained),
-        sum(p.numel() for p in params) / 1e6,
-        winfo.description,
-    )
-
+        _restore(state, trained, opt, sched, output)
+        for group, base in zip(opt.param_groups, sched.base_lrs, strict=True):
+            group["lr"] = base * lr_factor(step, tc)  # the schedule of a changed length
     transform = TrainTransform(**{k: conf["augment"][k] for k in ("ops", "magnitude", "enabled")})
     loss_fn = MultiSimilarity(**conf["loss"])
-    labels = make_labels(P, K, device)
-    amp = device.type == "cuda" and tc["precision"] == "bf16"
-    blocks = tc["trainable_blocks"]
 
-    def forward(images: torch.Tensor) -> torch.Tensor:
-        x = transform(images.to(device, non_blocking=True))
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-            return forward_train(model, x, blocks)
-
-    datas = [
-        SubBatches(s, i, P, K, tc["image_size"], conf["seed"], info.rank, tc["iterations"])
-        for i, s in enumerate(sources)
-    ]
-    workers = resolve_workers(tc["num_workers"])
-    logger.debug("%d loader worker(s) per dataset", workers)
-    iters = [loader(d, step, workers) for d in datas]
-    writer = _tensorboard(output) if info.is_main else None
-    model.train()
-    transform.train()
-    t0 = time.perf_counter()
-    from tqdm import tqdm
-
-    bar = tqdm(
-        range(step, tc["iterations"]),
-        initial=step,
-        total=tc["iterations"],
-        disable=not info.is_main,
-        desc="train",
-    )
-    for step in bar:
-        opt.zero_grad(set_to_none=True)
-        stats = accumulate_step(forward, [(next(it), labels) for it in iters], loss_fn)
-        dist.average_gradients(params)
-        if tc["grad_clip"]:
-            torch.nn.utils.clip_grad_norm_(params, tc["grad_clip"])
-        opt.step()
-        lr = opt.param_groups[0]["lr"]
-        sched.step()
-        done = step + 1
-        loss = dist.reduce_mean(sum(s[0] for s in stats), device)
-        mined = dist.reduce_mean(sum(s[1] for s in stats) / len(stats), device)
-        if not math.isfinite(loss):
-            raise ckpt.RunFolderError(f"loss became {loss} at iteration {done}; lower train.lr")
+    created = ckpt.prepare_run_dir(output, resume, overwrite) if info.is_main else False
+    try:
         if info.is_main:
-            bar.set_postfix(loss=f"{loss:.4f}", mined=f"{mined:.2f}")
-            if done % tc["log_every"] == 0 or done == tc["iterations"] or done == 1:
-                rec = {
-                    "step": done,
-                    "loss": loss,
-                    "mined_fraction": mined,
-                    "lr": lr,
-                    "sec_per_iter": (time.perf_counter() - t0) / (done - bar.initial),
-                    **{f"loss/{s.name}": v[0] for s, v in zip(sources, stats, strict=True)},
-                }
-                ckpt.log_metrics(output, rec)
-                if writer is not None:
-                    for k, v in rec.items():
-                        if k != "step":
-                            writer.add_scalar(k, v, done)
-            last = done == tc["iterations"]
-            if val is not None and (done % conf["val"]["every"] == 0 or last):
-                best = _validate(
-                    val, model, device, output, done, best, conf["val"]["metric"], writer
-                )
-            if done % tc["save_every"] == 0 or last:
-                _save(output, model, opt, sched, done, best)
+            if not resume:
+                conf["weights"] = str(winfo.path)  # the record of where the run started
+            if not resume or changes:
+                save_yaml(conf, output / ckpt.CONFIG_FILE)
+            if resume:
+                dropped = ckpt.truncate_metrics(output, step)
+                if dropped:
+                    logger.info("dropped %d metrics line(s) after iteration %d", dropped, step)
         dist.barrier()
-    if writer is not None:
-        writer.close()
-    dist.teardown()
+        logger.info(
+            "training %d tensors (%.1fM values) from %s",
+            len(trained),
+            sum(p.numel() for p in params) / 1e6,
+            winfo.description,
+        )
+        run = _Run(conf, output, info, device, model, trained, params, opt, sched)
+        run.train(sources, val, transform, loss_fn, step, best)
+    except BaseException:
+        if info.is_main and not resume and ckpt.remove_failed_start(output, created):
+            logger.info("removed the files of the failed start from %s", output)
+        raise
+    finally:
+        dist.teardown()
     return output
 
 
-def _validate(val, model, device, output: Path, step: int, best, metric: str, writer):
-    recalls = val.evaluate(model, device)
-    logger.info("validation at %d: %s", step, ", ".join(f"{k} {v:.2f}" for k, v in recalls.items()))
-    ckpt.log_metrics(output, {"step": step, "val": recalls})
-    if writer is not None:
-        for k, v in recalls.items():
-            writer.add_scalar(f"val/{k}", v, step)
-    if metric not in recalls:
-        raise ckpt.RunFolderError(f"val.metric {metric} not among {', '.join(recalls)}")
-    if best is None or recalls[metric] > best["value"]:
-        best = {"step": step, "value": recalls[metric], "metric": metric}
-        ckpt.save_model(model, output / "best" / ckpt.MODEL_FILE)
-        ckpt.log_metrics(output, {"step": step, "best": best})
-    return best
+def _restore(state: dict[str, Any], trained: list[str], opt, sched, output: Path) -> None:
+    """Load the optimizer and scheduler states of a checkpoint, checking they fit."""
+    saved = state.get("trained")
+    if saved is not None and list(saved) != trained:
+        raise ckpt.RunFolderError(
+            f"the run in {output} trains {len(saved)} tensors and this configuration "
+            f"{len(trained)} (train.trainable_blocks changed?); keep the run's config.yaml or "
+            "start a new run"
+        )
+    try:
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+    except (KeyError, ValueError, RuntimeError) as err:
+        raise ckpt.RunFolderError(
+            f"the optimizer state in {output / ckpt.STATE_FILE} does not fit this model ({err}); "
+            "keep the run's config.yaml or start a new run"
+        ) from None
 
 
-def _save(output: Path, model, opt, sched, step: int, best) -> None:
-    ckpt.save_model(model, output / ckpt.MODEL_FILE)
-    ckpt.save_state(
-        output,
-        {
+class _Run:
+    """The loop of one training process (logging, validation and saving on rank 0)."""
+
+    def __init__(self, conf, output: Path, info, device, model, trained, params, opt, sched):
+        self.conf, self.tc, self.output, self.info = conf, conf["train"], output, info
+        self.device, self.model, self.trained, self.params = device, model, trained, params
+        self.opt, self.sched = opt, sched
+        self.saved = 0  # the iteration of the last checkpoint
+
+    def train(self, sources, val, transform, loss_fn: MultiSimilarity, step: int, best) -> None:
+        from tqdm import tqdm
+
+        from .data import SubBatches, loader, resolve_workers
+        from .trainable import forward_train
+
+        conf, tc, info, device, model = self.conf, self.tc, self.info, self.device, self.model
+        P, K = tc["places_per_batch"], tc["images_per_place"]
+        labels = make_labels(P, K, device)
+        amp = device.type == "cuda" and tc["precision"] == "bf16"
+        blocks = tc["trainable_blocks"]
+
+        def forward(images: torch.Tensor) -> torch.Tensor:
+            x = transform(images.to(device, non_blocking=True))
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                return forward_train(model, x, blocks)
+
+        datas = [
+            SubBatches(s, i, P, K, tc["image_size"], conf["seed"], info.rank, tc["iterations"])
+            for i, s in enumerate(sources)
+        ]
+        workers = resolve_workers(tc["num_workers"])
+        logger.debug("%d loader worker(s) per dataset", workers)
+        iters = [loader(d, step, workers) for d in datas]
+        writer = _tensorboard(self.output, step) if info.is_main else None
+        model.train()
+        transform.train()
+        t0, first, self.saved = time.perf_counter(), step, step
+        bar = tqdm(
+            range(step, tc["iterations"]),
+            initial=step,
+            total=tc["iterations"],
+            disable=not info.is_main,
+            desc="train",
+        )
+        try:
+            for step in bar:
+                torch.manual_seed(iteration_seed(conf["seed"], step, info.rank))
+                self.opt.zero_grad(set_to_none=True)
+                try:
+                    batches = [(next(it), labels) for it in iters]
+                except DatasetError as err:
+                    raise self._stopped(err, step, best) from None
+                stats = accumulate_step(forward, batches, loss_fn)
+                del batches
+                means = dist.reduce_means(
+                    [sum(s[0] for s in stats), sum(s[1] for s in stats) / len(stats)]
+                    + [s[0] for s in stats],
+                    device,
+                )
+                loss, mined, per_source = means[0], means[1], means[2:]
+                done = step + 1
+                if not math.isfinite(loss):  # before the step: the weights stay finite
+                    raise ckpt.RunFolderError(
+                        f"loss became {loss} at iteration {done}; lower train.lr"
+                    )
+                dist.average_gradients(self.params)
+                if tc["grad_clip"]:
+                    torch.nn.utils.clip_grad_norm_(self.params, tc["grad_clip"])
+                self.opt.step()
+                lr = self.opt.param_groups[0]["lr"]
+                self.sched.step()
+                if info.is_main:
+                    bar.set_postfix(loss=f"{loss:.4f}", mined=f"{mined:.2f}")
+                    last = done == tc["iterations"]
+                    if done % tc["log_every"] == 0 or last or done == 1:
+                        rec = {
+                            "step": done,
+                            "loss": loss,
+                            "mined_fraction": mined,
+                            "lr": lr,
+                            "sec_per_iter": (time.perf_counter() - t0) / (done - first),
+                        }
+                        for s, v in zip(sources, per_source, strict=True):
+                            rec[f"loss/{s.name}"] = v
+                        ckpt.log_metrics(self.output, rec)
+                        if writer is not None:
+                            for k, v in rec.items():
+                                if k != "step":
+                                    writer.add_scalar(k, v, done)
+                    if val is not None and (done % conf["val"]["every"] == 0 or last):
+                        best = self._validate(val, done, best, writer)
+                    if done % tc["save_every"] == 0 or last:
+                        self._save(done, best)
+                dist.barrier()
+        finally:
+            if writer is not None:
+                writer.close()
+
+    def _stopped(self, err: DatasetError, step: int, best) -> DatasetError:
+        """The error for a sub-batch that could not be loaded, after saving the run."""
+        if self.info.is_main and self.info.world_size == 1 and step > self.saved:
+            self._save(step, best)
+        if (self.output / ckpt.STATE_FILE).exists():
+            return DatasetError(
+                f"{err}; the run is saved at iteration {self.saved}: fix the data and rerun "
+                "with --resume"
+            )
+        return err
+
+    def _validate(self, val, step: int, best, writer):
+        metric = self.conf["val"]["metric"]
+        recalls = val.evaluate(self.model, self.device)
+        logger.info(
+            "validation at %d: %s", step, ", ".join(f"{k} {v:.2f}" for k, v in recalls.items())
+        )
+        ckpt.log_metrics(self.output, {"step": step, "val": recalls})
+        if writer is not None:
+            for k, v in recalls.items():
+                writer.add_scalar(f"val/{k}", v, step)
+        if best is None or recalls[metric] > best["value"]:
+            best = {"step": step, "value": recalls[metric], "metric": metric}
+            ckpt.save_best(self.model, self.output, best)
+            ckpt.log_metrics(self.output, {"step": step, "best": best})
+        return best
+
+    def _save(self, step: int, best) -> None:
+        state = {
             "step": step,
-            "optimizer": opt.state_dict(),
-            "scheduler": sched.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(),
             "best": best,
-            "torch_rng": torch.get_rng_state(),
-        },
-    )
-    logger.info("saved %s at iteration %d", output / ckpt.MODEL_FILE, step)
+            "trained": self.trained,
+        }
+        ckpt.save_checkpoint(self.output, self.model, state)
+        self.saved = step
+        logger.info("saved %s at iteration %d", self.output / ckpt.MODEL_FILE, step)
 
 
-def _tensorboard(output: Path):
+def _tensorboard(output: Path, step: int):
+    """A TensorBoard writer (None when not installed); a resumed run purges the events
+    after its checkpoint ``step``, which it logs again."""
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
         return None
-    return SummaryWriter(str(output / "tb"))
+    return SummaryWriter(str(output / ckpt.TB_DIR), purge_step=step + 1 if step else None)

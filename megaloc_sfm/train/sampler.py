@@ -93,15 +93,36 @@ class CovisGraph:
 
 
 def sample_cliques(
-    rng: np.random.Generator, graphs: list[CovisGraph], places: int, per_place: int
+    rng: np.random.Generator,
+    graphs: list[CovisGraph],
+    places: int,
+    per_place: int,
+    attempts: int = 8,
 ) -> list[list[ImageRef]]:
     """``places`` non-overlapping quadruplets (cliques of ``per_place``), one class each.
 
     Graphs are visited in random order, one quadruplet each, then again while
     places are missing: a graph gives further quadruplets only from images
     that overlap none already drawn from it. At most one graph per ``key``.
+    A draw that falls short is made again, up to ``attempts`` times.
     """
     usable = [g for g in graphs if g.can_hold(per_place)]
+    best = 0
+    for _ in range(attempts):
+        out = _draw_cliques(rng, usable, places, per_place)
+        if len(out) == places:
+            return out
+        best = max(best, len(out))
+    raise DatasetError(
+        f"could only draw {best} non-overlapping groups of {per_place} mutually "
+        f"overlapping images from {len(usable)} scene(s), {places} are needed; add scenes "
+        "or lower train.places_per_batch"
+    )
+
+
+def _draw_cliques(
+    rng: np.random.Generator, usable: list[CovisGraph], places: int, per_place: int
+) -> list[list[ImageRef]]:
     order = rng.permutation(len(usable)).tolist()
     chosen: list[int] = []
     keys: set[str] = set()
@@ -128,12 +149,6 @@ def sample_cliques(
                 banned[i] |= g.neighbours[j]
             still.append(i)
         active = still
-    if len(out) < places:
-        raise DatasetError(
-            f"could only draw {len(out)} non-overlapping groups of {per_place} mutually "
-            f"overlapping images from {len(usable)} scene(s), {places} are needed; add scenes "
-            "or lower train.places_per_batch"
-        )
     return out
 
 
@@ -194,8 +209,14 @@ class GraphSource(TrainSource):
         return len(self.graphs)
 
     def check(self, places: int, per_place: int) -> None:
+        """Refuse, before training, a source that cannot give ``places`` quadruplets: a
+        trial draw (a fixed seed) must succeed, or the draws of the run would fail."""
         if not any(g.can_hold(per_place) for g in self.graphs):
             raise DatasetError(f"no {self.name} graph has {per_place} {self.too_sparse}")
+        try:
+            sample_cliques(np.random.default_rng(0), self.graphs, places, per_place)
+        except DatasetError as err:
+            raise DatasetError(f"dataset '{self.name}': {err}") from None
 
     def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
         return sample_cliques(rng, self.graphs, places, per_place)

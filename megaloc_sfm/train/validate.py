@@ -14,9 +14,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..config import ConfigError
 from ..errors import UserError
 from ..recall import recall_at_n
 from .augment import resize_square
+
+RECALL_NS = (1, 5, 10)  # the recalls computed; val.metric picks one of them
 
 default_conf: dict[str, Any] = {
     "root": None,  # folder holding the three below; None disables validation
@@ -69,21 +72,34 @@ class ValidationSet:
             root / conf["ground_truth"], self.queries, self.database
         )
         self.conf = conf
+        if not any(len(p) for p in self.positives):
+            raise UserError(
+                f"validation set {root}: no query has a positive in {conf['ground_truth']}"
+            )
+        # R@N with N >= the database size counts every query (100% whatever the model), as
+        # megaloc-eval leaves them out; the metric that picks the best weights must be kept
+        self.ns = [n for n in RECALL_NS if n < len(self.database)]
+        metric = conf["metric"]
+        if metric not in {f"R@{n}" for n in self.ns}:
+            kept = ", ".join(f"R@{n}" for n in self.ns) or "none"
+            raise ConfigError(
+                f"val.metric {metric} cannot pick the best weights: the validation database "
+                f"{self.db_dir} has {len(self.database)} image(s), and R@N needs more than N "
+                f"(it is 100% whatever the model otherwise); use one of: {kept}, or a larger "
+                "database"
+            )
 
     def evaluate(self, model: torch.nn.Module, device: torch.device) -> dict[str, float]:
-        """Recall@1/5/10 of ``model`` (evaluated in eval mode, restored afterwards)."""
+        """Recall@N of ``model`` for the N of :data:`RECALL_NS` smaller than the database
+        (evaluated in eval mode, restored afterwards)."""
         was_training = model.training
         model.eval()
         size, batch = self.conf["image_size"], self.conf["batch_size"]
         q = describe(model, [self.query_dir / n for n in self.queries], size, batch, device)
         d = describe(model, [self.db_dir / n for n in self.database], size, batch, device)
         model.train(was_training)
-        k = min(10, len(self.database))
+        k = max(self.ns)
         ranked = torch.topk(q @ d.T, k, dim=1).indices.cpu().numpy()
         valid = [i for i, p in enumerate(self.positives) if len(p)]
-        if not valid:
-            raise UserError("validation set: no query has a positive in the ground truth")
-        recall = recall_at_n(
-            ranked[valid], [self.positives[i] for i in valid], [n for n in (1, 5, 10) if n <= k]
-        )
+        recall = recall_at_n(ranked[valid], [self.positives[i] for i in valid], self.ns)
         return {f"R@{n}": value for n, value in recall.items()}

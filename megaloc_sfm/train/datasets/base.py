@@ -121,6 +121,16 @@ class GroupSource(TrainSource):
     def num_places(self) -> int:
         return len(self.groups)
 
+    def check(self, places: int, per_place: int) -> None:
+        """Only groups of at least ``per_place`` images can be drawn: count those."""
+        usable = sum(len(g) >= per_place for g in self.groups)
+        if usable < places:
+            raise DatasetError(
+                f"dataset '{self.name}' has {usable} places with at least {per_place} images "
+                f"(train.images_per_place), fewer than the {places} places per sub-batch; "
+                "lower train.places_per_batch or train.images_per_place, or add data"
+            )
+
     def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
         return sample_groups(rng, self.groups, places, per_place)
 

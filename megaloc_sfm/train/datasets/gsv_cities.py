@@ -21,6 +21,7 @@ from .base import DatasetError, GroupSource, ImageRef, TrainSource, require_dir
 default_conf: dict[str, Any] = {"root": None, "cities": None, "min_images": 4}
 
 COLUMNS = ("place_id", "year", "month", "northdeg", "city_id", "lat", "lon", "panoid")
+INT_COLUMNS = ("place_id", "year", "month", "northdeg")  # formatted as integers in file names
 
 
 def image_name(row: dict[str, str]) -> str:
@@ -44,9 +45,24 @@ def read_city(root: Path, city: str) -> dict[int, list[ImageRef]]:
             raise DatasetError(f"{path} lacks the column(s) {', '.join(missing)}")
         places: dict[int, list[ImageRef]] = {}
         for row in reader:
+            if any(row.get(c) is None for c in COLUMNS):
+                raise DatasetError(f"{path}:{reader.line_num}: the row has too few columns")
+            bad = [c for c in INT_COLUMNS if not _is_int_text(row[c])]
+            if bad:
+                raise DatasetError(
+                    f"{path}:{reader.line_num}: {bad[0]} must be an integer, got {row[bad[0]]!r}"
+                )
             ref = ImageRef(root / "Images" / row["city_id"] / image_name(row))
             places.setdefault(int(row["place_id"]), []).append(ref)
     return places
+
+
+def _is_int_text(text: str) -> bool:
+    try:
+        int(text)
+    except ValueError:
+        return False
+    return True
 
 
 class GSVCitiesSource(GroupSource):

@@ -71,12 +71,18 @@ def read_city(city_dir: Path) -> list[dict[str, Any]]:
             except (KeyError, ValueError) as err:
                 raise DatasetError(f"{post}: row {key} lacks easting/northing") from err
             ca = raw.get(key, {}).get("ca")
+            try:
+                ca = float(ca) if ca not in (None, "") else None
+            except ValueError:
+                raise DatasetError(
+                    f"{d / 'raw.csv'}: row {key}: ca (compass angle) must be a number, got {ca!r}"
+                ) from None
             images.append(
                 {
                     "path": d / "images" / f"{key}.jpg",
                     "xy": xy,
                     "seq": seqs.get(key, {}).get("sequence_key", f"{sub}:{key}"),
-                    "ca": float(ca) if ca not in (None, "") else None,
+                    "ca": ca,
                 }
             )
     return images
@@ -117,7 +123,12 @@ def make_places(images: list[dict[str, Any]], conf: dict[str, Any], seed: int = 
 
 
 def spread_sequences(rng: np.random.Generator, members: list[tuple[ImageRef, str]], k: int):
-    """``k`` images of a place, taking one per sequence in turn (random order)."""
+    """``k`` images of a place, taking one per sequence in turn (random order).
+
+    Raises DatasetError when the place has fewer than ``k`` images.
+    """
+    if len(members) < k:
+        raise DatasetError(f"an MSLS place has {len(members)} images, {k} are needed")
     by_seq: dict[str, list[ImageRef]] = defaultdict(list)
     for ref, seq in members:
         by_seq[seq].append(ref)
@@ -125,7 +136,7 @@ def spread_sequences(rng: np.random.Generator, members: list[tuple[ImageRef, str
     pools = [[p[i] for i in rng.permutation(len(p))] for p in pools]
     pools = [pools[i] for i in rng.permutation(len(pools))]
     out: list[ImageRef] = []
-    while len(out) < k:
+    while len(out) < k:  # ends: every pass takes at least one image while any is left
         for pool in pools:
             if pool and len(out) < k:
                 out.append(pool.pop())
@@ -168,20 +179,34 @@ class MSLSSource(TrainSource):
     def num_places(self) -> int:
         return len(self.places)
 
+    def usable(self, per_place: int) -> np.ndarray:
+        """Indices of the places with at least ``per_place`` images."""
+        return np.flatnonzero([len(m) >= per_place for _, m in self.places])
+
+    def check(self, places: int, per_place: int) -> None:
+        usable = len(self.usable(per_place))
+        if usable < places:
+            raise DatasetError(
+                f"dataset 'msls' has {usable} places with at least {per_place} images "
+                f"(train.images_per_place), fewer than the {places} places per sub-batch; "
+                "lower train.places_per_batch or train.images_per_place, or add cities"
+            )
+
     def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
         self.check(places, per_place)
+        usable = self.usable(per_place)
         if self.descriptors is not None:
-            idx = hard_place_batch(
+            picked = hard_place_batch(
                 rng,
-                self.descriptors,
-                self.positions,
+                self.descriptors[usable],
+                self.positions[usable],
                 places,
                 self.conf["place_spacing"],
                 self.conf["hard_pool"],
             )
         else:
-            idx = rng.choice(len(self.places), size=places, replace=False).tolist()
-        return [spread_sequences(rng, self.places[i][1], per_place) for i in idx]
+            picked = rng.choice(len(usable), size=places, replace=False).tolist()
+        return [spread_sequences(rng, self.places[usable[i]][1], per_place) for i in picked]
 
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:

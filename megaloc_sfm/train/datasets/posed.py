@@ -79,7 +79,14 @@ def read_poses_txt(scene: Path) -> tuple[list[Path], np.ndarray, np.ndarray]:
         parts = line.split()
         if len(parts) != 8:
             raise DatasetError(f"{path}:{num}: expected 'name qw qx qy qz tx ty tz'")
-        q, t = np.array(parts[1:5], float), np.array(parts[5:8], float)
+        try:
+            q, t = np.array(parts[1:5], float), np.array(parts[5:8], float)
+        except ValueError:
+            raise DatasetError(
+                f"{path}:{num}: qw qx qy qz tx ty tz must be numbers, got {' '.join(parts[1:])}"
+            ) from None
+        if not (np.isfinite(q).all() and np.isfinite(t).all() and np.linalg.norm(q) > 0):
+            raise DatasetError(f"{path}:{num}: the pose must be finite with a non-zero quaternion")
         R = quat_to_rot(q)
         paths.append(scene / parts[0])
         centres.append(-R.T @ t)

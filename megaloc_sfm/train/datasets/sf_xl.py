@@ -85,13 +85,22 @@ class SFXLSource(TrainSource):
     def num_places(self) -> int:
         return max((len(g) for g in self.groups), default=0)
 
-    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
+    def _groups(self, places: int, per_place: int) -> list[list[tuple[int, int]]]:
         groups = [[c for c in g if len(self.classes[c]) >= per_place] for g in self.groups]
         groups = [g for g in groups if len(g) >= places]
         if not groups:
             raise DatasetError(
-                f"{self.name}: no group holds {places} classes of {per_place} images"
+                f"{self.name}: no group of cells holds {places} classes of {per_place} images "
+                "(a sub-batch takes its classes from one group); lower "
+                "train.places_per_batch or train.images_per_place, or add data"
             )
+        return groups
+
+    def check(self, places: int, per_place: int) -> None:
+        self._groups(places, per_place)
+
+    def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
+        groups = self._groups(places, per_place)
         group = groups[rng.integers(len(groups))]
         return [choose(rng, self.classes[c], per_place) for c in choose(rng, group, places)]
 

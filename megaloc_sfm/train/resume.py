@@ -1,0 +1,134 @@
+"""``--resume``: the run's saved ``config.yaml`` is its configuration.
+
+``megaloc-train --output RUN --resume`` alone continues a run. Options given
+with it (a ``--config`` file, quick options, ``key=value``) must agree with
+the saved configuration, except :data:`SAFE_ON_RESUME`, which leave the images
+drawn unchanged:
+
+- ``train.iterations``: extends (or shortens) the run; the learning-rate
+  schedule is then that of a run of the new length, from the resumed step on;
+- ``train.num_workers``, ``train.log_every``, ``train.save_every``,
+  ``val.every``, ``val.batch_size``: speed, logging, checkpoints;
+- ``device``: continue on another machine (GPU arithmetic, bf16 autocast,
+  is not bit-identical to the CPU's).
+
+Anything else that differs is refused in one line listing the differences.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from pathlib import Path
+from typing import Any
+
+from ..config import ConfigError, load_yaml, merge_conf
+from . import checkpoint as ckpt
+from .options import normalise
+
+logger = logging.getLogger(__name__)
+
+SAFE_ON_RESUME = (
+    "train.iterations",
+    "train.num_workers",
+    "train.log_every",
+    "train.save_every",
+    "val.every",
+    "val.batch_size",
+    "device",
+)
+
+
+def given_keys(conf: dict[str, Any], prefix: str = "") -> list[str]:
+    """Dotted paths of the values set in ``conf`` (lists, such as ``datasets``, are values)."""
+    out = []
+    for key, value in conf.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict) and value:
+            out += given_keys(value, f"{path}.")
+        elif not isinstance(value, dict):
+            out.append(path)
+    return out
+
+
+def lookup(conf: dict[str, Any], key: str) -> Any:
+    node: Any = conf
+    for part in key.split("."):
+        node = node[part]
+    return node
+
+
+def _assign(conf: dict[str, Any], key: str, value: Any) -> None:
+    *parents, last = key.split(".")
+    node = conf
+    for part in parents:
+        node = node[part]
+    node[last] = value
+
+
+def _full_dataset(spec: Any) -> Any:
+    """A dataset entry with its module's defaults filled in, for comparing entries."""
+    if not isinstance(spec, dict) or not isinstance(spec.get("type"), str):
+        return spec
+    try:
+        module = importlib.import_module(f"{__package__}.datasets.{spec['type']}")
+        rest = {k: v for k, v in spec.items() if k != "type"}
+        return {"type": spec["type"], **merge_conf(module.default_conf, rest)}
+    except (ImportError, ConfigError):
+        return spec
+
+
+def same(a: Any, b: Any) -> bool:
+    """Equal values; strings naming one path (``runs/x`` and ``/abs/runs/x/``) are equal."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a is b
+    if isinstance(a, str) and isinstance(b, str) and a != b:
+        return Path(a).expanduser().resolve() == Path(b).expanduser().resolve()
+    return bool(a == b)
+
+
+def _show(value: Any) -> str:
+    text = repr(value) if isinstance(value, str) else str(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def resume_conf(output: Path, user: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The configuration of the run in ``output``, with the safe changes of ``user`` applied.
+
+    Returns ``(conf, changes)``; ``changes`` maps each changed key to its new value
+    (empty when the saved config.yaml stays as it is). Raises ConfigError listing the
+    options of ``user`` that differ from the saved configuration.
+    """
+    path = output / ckpt.CONFIG_FILE
+    raw = load_yaml(path)
+    try:
+        saved = normalise(raw, where="conf")
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}; fix that file to resume the run") from None
+    mine = normalise(user)
+    changes: dict[str, Any] = {}
+    refused = []
+    for key in given_keys(user):
+        new, old = lookup(mine, key), lookup(saved, key)
+        if key == "datasets":
+            new, old = [_full_dataset(d) for d in new], [_full_dataset(d) for d in old]
+        if same(new, old):
+            continue
+        if key in SAFE_ON_RESUME:
+            changes[key] = lookup(mine, key)
+        else:
+            refused.append(f"{key} {_show(new)} (run: {_show(old)})")
+    if refused:
+        raise ConfigError(
+            f"--resume continues {output} with its saved {path.name}, and the command line "
+            f"differs from it in: {'; '.join(refused)}. Drop those options (on resume only "
+            f"{', '.join(SAFE_ON_RESUME)} may change), or start a new run in another --output"
+        )
+    for key, value in changes.items():
+        logger.info("resuming with %s = %s (the run had %s)", key, value, lookup(saved, key))
+        _assign(saved, key, value)
+    return saved, changes
