@@ -5,6 +5,7 @@ descriptors:
   conf: {}
 features:
   max_image_size: null      # null: the reference megaloc-sfm run's setting (its config.yaml)
+  extraction: {}            # pycolmap SIFT options, merged over the reference run's own
 max_ratio: 0.8              # SIFT ratio test
 max_distance: 0.7           # SIFT max angular distance (rad)
 ransac_threshold: 12.0      # px, LO-RANSAC (--ransac-threshold)

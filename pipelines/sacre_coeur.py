@@ -4,7 +4,7 @@
                                     [--overwrite]
 
 Runs the whole pipeline (MegaLoc descriptors, pairs, SIFT, matching, incremental
-mapping) and prints where the model and summary are. With ``--localize`` it
+mapping) and prints where the model, summary.json and the top-down plot are. With ``--localize`` it
 then builds a reference from 8 photos and localizes the other 2 in it (a rerun
 resumes the models and refuses to replace poses.txt unless ``--overwrite``).
 Without reachable MegaLoc weights it stops with exit status 2 and says how to

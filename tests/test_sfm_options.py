@@ -40,7 +40,7 @@ def test_nested_overrides_reach_pycolmap() -> None:
 
 
 def test_unknown_pycolmap_option_is_named() -> None:
-    with pytest.raises(ConfigError, match=r"colmap\.incremental\.mapper\.init_min_num_inlier'"):
+    with pytest.raises(ConfigError, match=r"'mapping\.incremental\.mapper\.init_min_num_inlier'"):
         options.mapper_options("incremental", 1, {"mapper": {"init_min_num_inlier": 3}})
     with pytest.raises(ConfigError, match="max_num_feature"):
         options.extraction_options(640, 1, {"sift": {"max_num_feature": 10}})
@@ -61,8 +61,12 @@ def test_bad_values_are_named() -> None:
 
 
 def test_shipped_configs_are_valid() -> None:
+    from megaloc_sfm.colmap import localize
+
     for path in sorted((ROOT / "configs").glob("sfm*.yaml")):
         sfm.check_conf(merge_conf(sfm.default_conf, load_yaml(path), path.name))
+    path = ROOT / "configs" / "localize.yaml"
+    localize.check_conf(merge_conf(localize.default_conf, load_yaml(path), path.name))
 
 
 @pytest.mark.parametrize(

@@ -145,10 +145,13 @@ def test_exactly_the_listed_pairs_are_matched(full_run) -> None:
         for pid in pair_ids:
             a, b = pycolmap.pair_id_to_image_pair(pid)
             verified.add(frozenset((ids[a], ids[b])))
-        assert db.num_matched_image_pairs() == len(pairs)
+        assert db.num_matched_image_pairs() == len(pairs)  # a row per listed pair, even empty
+        id_of = {name: i for i, name in ids.items()}
+        with_matches = sum(len(db.read_matches(id_of[a], id_of[b])) > 0 for a, b in pairs)
     assert verified <= {frozenset(p) for p in pairs}
     s = json.loads((out / "summary.json").read_text())
-    assert s["pairs"]["matched"] == len(pairs)
+    assert s["pairs"]["matched"] == with_matches > 0.8 * len(pairs)
+    assert s["pairs"]["verified"] <= s["pairs"]["matched"]
 
 
 def test_rerun_skips_every_stage(full_run) -> None:

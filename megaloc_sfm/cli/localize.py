@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--queries",
         type=Path,
-        help="query image folder, or an hloc query list 'name MODEL W H params...'",
+        help="query image folder, one query image, or an hloc query list "
+        "'name MODEL W H params...'",
     )
     p.add_argument(
         "--query-images",
@@ -56,7 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="GT_POSES",
         help="ground-truth poses (same format): print the share within each threshold",
     )
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+    p.add_argument(
+        "--set",
+        nargs="*",
+        action="extend",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config overrides, e.g. features.extraction.sift.max_num_features=4096 (may be "
+        "repeated)",
+    )
     p.add_argument(
         "--overwrite",
         action="store_true",
@@ -121,11 +131,22 @@ def _body(args: argparse.Namespace) -> int:
         result = pose_eval.evaluate_poses(
             pose_eval.read_poses(args.output), pose_eval.read_poses(args.evaluate)
         )
-        eval_path.write_text(json.dumps(result, indent=2))
+        eval_path.write_text(json.dumps(_finite(result), indent=2))
         shown = pose_eval.format_recall(result)
         print(f"{result['localized']}/{result['queries']} localized; {shown}")
         print(f"per-query errors: {eval_path}")
     return 0
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with infinite or NaN floats (a query without a pose) as None: valid JSON."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def main(argv: Sequence[str] | None = None) -> int:

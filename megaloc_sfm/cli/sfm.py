@@ -37,9 +37,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--set",
         nargs="*",
+        action="extend",
         default=[],
         metavar="KEY=VALUE",
-        help="config overrides, e.g. mapping.incremental.mapper.init_min_num_inliers=50",
+        help="config overrides, e.g. mapping.incremental.mapper.init_min_num_inliers=50 "
+        "(may be repeated)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace files no run recorded")
     add_common_args(p, weights=True)
@@ -86,9 +88,40 @@ def user_conf(
 
     from_file = load_yaml(config) if config else {}
     from_set = parse_dotlist(list(dotlist))
-    merge_user_conf(default, from_file, f"in {config}")
-    merge_user_conf(default, from_set, "(from --set)")
+    schema = _schema(default)
+    _check_source(schema, from_file, f"in {config}")
+    _check_source(schema, from_set, "(from --set)")
     return merge_user_conf(default, _deep_update(from_file, from_set), "")
+
+
+def _schema(default: Mapping[str, Any]) -> dict[str, Any]:
+    """``default`` with the open slots that have known keys filled in, for checking only.
+
+    ``pairs`` takes megaloc_sfm.pairs' keys and ``descriptors.conf`` megaloc_sfm.extract's,
+    so that a misspelled one is reported with its source like any other key.
+    """
+    from ..config import merge_conf
+    from ..extract_conf import default_conf as extract_default
+    from ..pairs import default_conf as pairs_default
+
+    out = merge_conf(default, {}, "")
+    if out.get("pairs") == {}:
+        out["pairs"] = merge_conf(pairs_default, {}, "")
+    if isinstance(out.get("descriptors"), dict) and out["descriptors"].get("conf") == {}:
+        out["descriptors"]["conf"] = merge_conf(extract_default, {}, "")
+    return out
+
+
+def _check_source(schema: Mapping[str, Any], override: Mapping[str, Any], source: str) -> None:
+    """Unknown keys, and values given for a group of options, named with their ``source``."""
+    from ..colmap.checks import groups
+    from ..config import ConfigError
+
+    merged = merge_user_conf(schema, override, source)
+    try:
+        groups(schema, merged)
+    except ConfigError as err:
+        raise ConfigError(f"{err} {source}") from None
 
 
 def _deep_update(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
@@ -154,6 +187,8 @@ def _body(args: argparse.Namespace) -> int:
         f"mean reprojection error {s['mean_reprojection_error']:.2f} px, "
         f"{s['pairs']['listed']} pairs of {s['pairs']['exhaustive']} exhaustive)"
     )
+    if s.get("plot"):
+        print(f"plot: {args.outputs / s['plot']}")
     return 0
 
 

@@ -20,10 +20,13 @@ from tqdm import tqdm
 from ..config import merge_conf
 from ..errors import UserError
 from . import features
+from .checks import boolean, groups, integer, number, writable_file
+from .localize_descriptors import REF_DESCRIPTORS, describe_both
 from .matching import match_sift
-from .queries import QueryCamera, camera_for_query, read_query_list
+from .queries import QueryCamera, camera_for_query, find_queries
 from .reconstruction import read_model, registered_names
-from .retrieval_stages import check_retrieval_conf, descriptor_conf
+from .retrieval_stages import check_retrieval_conf
+from .sfm_conf import check_features
 from .state import fingerprint
 
 logger = logging.getLogger(__name__)
@@ -45,7 +48,25 @@ default_conf: dict[str, Any] = {
     "seed": 0,  # RANSAC random seed (-1: random)
 }
 
-REF_DESCRIPTORS = "global-feats-megaloc.h5"
+
+def check_conf(conf: Mapping[str, Any], devices: bool = True) -> None:
+    """Every value checked before any work (ConfigError naming the option).
+
+    ``devices``: also refuse a descriptor device this machine lacks (no model given).
+    """
+    groups(default_conf, conf)
+    if conf["fallback"] not in ("none", "top1"):
+        raise UserError(f"--fallback must be none or top1; got {conf['fallback']!r}")
+    integer(conf["num"], "num", 1, " (--num)")
+    number(conf["ransac_threshold"], "ransac_threshold", above=0, hint=" (--ransac-threshold)")
+    integer(conf["min_inliers"], "min_inliers", 0, " (--min-inliers)")
+    number(conf["max_ratio"], "max_ratio", above=0, at_most=1)
+    number(conf["max_distance"], "max_distance", above=0)
+    boolean(conf["refine_focal"], "refine_focal")
+    boolean(conf["refine_extra_params"], "refine_extra_params")
+    integer(conf["seed"], "seed", -1, " (-1: random)")
+    check_features(conf["features"], "features", sfm=False)
+    check_retrieval_conf(conf["descriptors"], devices=devices)
 
 
 class LocalizationError(UserError):
@@ -78,53 +99,6 @@ def find_reference_database(reference: Path, database: Path | None = None) -> Pa
         f"no COLMAP database.db in {reference} or {reference.parent}: the reference SIFT "
         "keypoints are needed; pass --reference-db (megaloc-sfm writes it beside sfm/)"
     )
-
-
-def reference_descriptors_path(reference: Path) -> Path:
-    """The descriptor cache by the reference: megaloc-sfm's file if there, else in the model."""
-    beside = reference.parent / REF_DESCRIPTORS
-    return beside if beside.is_file() else reference / REF_DESCRIPTORS
-
-
-class LazyModel:
-    """MegaLoc loaded on first use only (nothing is loaded when every descriptor is cached)."""
-
-    def __init__(self, desc: Mapping[str, Any], weights: str | Path | None, model: Any | None):
-        self.desc, self.weights, self.model, self.info = desc, weights, model, None
-
-    def get(self) -> tuple[Any, Any]:
-        if self.model is None:
-            from .. import extract
-            from ..weights import load_megaloc
-
-            device = extract.pick_device(descriptor_conf(self.desc)["device"])
-            self.model, self.info = load_megaloc(self.weights, device=device)
-        return self.model, self.info
-
-
-def describe(
-    desc: Mapping[str, Any], image_dir: Path, names: Sequence[str], output: Path, model: LazyModel
-) -> tuple[list[str], np.ndarray]:
-    """MegaLoc descriptors of ``names`` (computed once, cached in ``output``): ``[N, D]``."""
-    from .. import extract
-    from ..io.h5 import list_names, read_descriptors
-
-    have = set(list_names(output)) if output.is_file() else set()
-    if not set(names) <= have:
-        net, info = model.get()
-        report = extract.run(
-            descriptor_conf(desc),
-            image_dir,
-            output,
-            image_list=list(names),
-            model=net,
-            weights_info=info,
-        )
-        if getattr(report, "failed", None):
-            raise LocalizationError(
-                f"MegaLoc failed on {len(report.failed)} image(s) in {image_dir}"
-            )
-    return read_descriptors(output, names)
 
 
 def retrieve(q: np.ndarray, db: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -235,42 +209,35 @@ def main(
     inliers, success, intrinsics source). Either existing is refused (before
     any work) unless ``overwrite``.
     """
-    from ..io.images import list_images
     from .pose_eval import rotmat_to_quat, write_poses
 
     conf = merge_conf(default_conf, conf)
-    if conf["fallback"] not in ("none", "top1"):
-        raise UserError(f"--fallback must be none or top1; got {conf['fallback']!r}")
-    features.device(conf["features"]["device"])
-    if model is None:
-        check_retrieval_conf(conf["descriptors"])
+    check_conf(conf, devices=model is None)
     reference, output = Path(reference), Path(output)
+    writable_file(output, "--output")
     if not overwrite:
         check_free([output, log_path(output)])
     rec = read_model(reference)
     db_path = find_reference_database(reference, reference_db)
-    feat = dict(conf["features"])
-    feat = _reference_features(reference, feat)
+    feat = reference_features(reference, conf["features"])
     db_names = registered_names(rec)
     if not db_names:
         raise LocalizationError(f"the reference model {reference} has no registered image")
-
-    if Path(queries).is_file():
-        qlist = read_query_list(Path(queries))
-        qdir = Path(query_images) if query_images else Path(queries).parent
-        qnames = list(qlist)
-        list_images(qdir, qnames)  # checks the listed files exist
-    else:
-        qdir = Path(query_images) if query_images else Path(queries)
-        qnames = list_images(qdir)
-        qlist = {}
+    qdir, qnames, qlist = find_queries(Path(queries), query_images)
 
     output.parent.mkdir(parents=True, exist_ok=True)
-    db_cache = reference_descriptors_path(reference)
-    net = LazyModel(conf["descriptors"], weights, model)
-    _, db_desc = describe(conf["descriptors"], reference_images, db_names, db_cache, net)
     q_cache = output.with_name(output.stem + "-queries-" + REF_DESCRIPTORS)
-    _, q_desc = describe(conf["descriptors"], qdir, qnames, q_cache, net)
+    db_desc, q_desc = describe_both(
+        conf["descriptors"],
+        reference,
+        reference_images,
+        db_names,
+        qdir,
+        qnames,
+        q_cache,
+        weights=weights,
+        model=model,
+    )
     scores, idx = retrieve(q_desc, db_desc, int(conf["num"]))
 
     index = ReferenceIndex(rec, db_path)
@@ -333,18 +300,40 @@ def log_path(output: Path) -> Path:
     return output.with_name(output.stem + "_log.json")
 
 
-def _reference_features(reference: Path, feat: dict[str, Any]) -> dict[str, Any]:
-    """Use the SIFT settings the reference was built with (its megaloc-sfm config.yaml)."""
-    from ..config import load_yaml
+def reference_features(reference: Path, feat: Mapping[str, Any]) -> dict[str, Any]:
+    """The query SIFT settings: the reference megaloc-sfm run's (its config.yaml), ``feat`` on top.
 
+    ``feat["max_image_size"]`` null (or "reference") takes the reference's (1600
+    without a config.yaml); ``feat["extraction"]`` overrides are merged over the
+    reference's own, key by key, so that the user's always win.
+    """
+    from ..config import load_yaml
+    from .checks import pycolmap_check
+    from .options import check_options, extraction_options
+
+    out = dict(feat)
     cfg = reference.parent / "config.yaml"
-    if feat.get("max_image_size") in (None, "reference") and cfg.is_file():
-        ref_feat = load_yaml(cfg).get("features", {})
-        feat["max_image_size"] = ref_feat.get("max_image_size", 1600)
-        feat["extraction"] = ref_feat.get("extraction", feat["extraction"])
-    if feat.get("max_image_size") in (None, "reference"):
-        feat["max_image_size"] = 1600
-    return feat
+    ref = load_yaml(cfg).get("features", {}) if cfg.is_file() else {}
+    ref = ref if isinstance(ref, Mapping) else {}
+    if out.get("max_image_size") in (None, "reference"):
+        size = ref.get("max_image_size", 1600)
+        out["max_image_size"] = integer(size, f"features.max_image_size in {cfg}", -1)
+    ref_ext = ref.get("extraction") or {}
+    check_options(pycolmap.FeatureExtractionOptions, ref_ext, f"features.extraction in {cfg}")
+    out["extraction"] = _deep_update(ref_ext, out.get("extraction") or {})
+    opts = extraction_options(out["max_image_size"], out["num_threads"], out["extraction"])
+    pycolmap_check(opts, "features.extraction (over the reference's)")
+    return out
+
+
+def _deep_update(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _deep_update(out[key], value)
+        else:
+            out[key] = value
+    return out
 
 
 def _write_json(data: Mapping[str, Any], path: Path) -> None:

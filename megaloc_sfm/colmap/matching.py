@@ -84,8 +84,8 @@ def num_exhaustive(n: int) -> int:
 def match_database(conf: Mapping[str, Any], database: Path, pairs_path: Path) -> dict[str, int]:
     """Match and geometrically verify exactly the pairs in ``pairs_path``.
 
-    Returns ``{"pairs": listed, "matched": pairs with raw matches,
-    "verified": pairs with a verified two-view geometry}``.
+    Returns ``{"pairs": listed, "matched": pairs with at least one raw match,
+    "verified": pairs with a two-view geometry that has inliers}`` (see :func:`pair_counts`).
 
     Raises:
         MatchingIncompleteError: a listed pair has no matches or no two-view
@@ -122,11 +122,24 @@ def match_database(conf: Mapping[str, Any], database: Path, pairs_path: Path) ->
                 f"{len(pairs)} pairs of {pairs_path.name} (e.g. {a} {b}) are not in {database}; "
                 "rerun to redo the matching"
             )
-        return {
-            "pairs": len(pairs),
-            "matched": int(db.num_matched_image_pairs()),
-            "verified": int(db.num_verified_image_pairs()),
-        }
+        return {"pairs": len(pairs), **pair_counts(db, pairs)}
+
+
+def pair_counts(db: pycolmap.Database, pairs: Sequence[tuple[str, str]]) -> dict[str, int]:
+    """``{"matched": pairs with at least one match, "verified": pairs with inliers}``.
+
+    Only ``pairs`` count. pycolmap keeps a row for every pair it processed, empty
+    ones included, so its ``num_matched_image_pairs`` is the number listed.
+    """
+    ids = {im.name: im.image_id for im in db.read_all_images()}
+    wanted = {pycolmap.image_pair_to_pair_id(ids[a], ids[b]) for a, b in pairs}
+    counts = {}
+    for name, (pair_ids, nums) in (
+        ("matched", db.read_num_matches()),
+        ("verified", db.read_two_view_geometry_num_inliers()),
+    ):
+        counts[name] = sum(1 for p, n in zip(pair_ids, nums, strict=True) if n > 0 and p in wanted)
+    return counts
 
 
 def missing_pairs(db: pycolmap.Database, pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:

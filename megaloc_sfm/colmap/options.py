@@ -65,6 +65,8 @@ def apply_options(obj: T, overrides: Mapping[str, Any] | None, where: str = "opt
     Raises ConfigError naming the full key (``where.key.sub``) for an option
     that ``obj`` does not have, or a value pycolmap refuses.
     """
+    if overrides is not None and not isinstance(overrides, Mapping):
+        raise ConfigError(f"option '{where}' is a group of options; give a mapping")
     known = _known(obj)
     for key, value in (overrides or {}).items():
         path = f"{where}.{key}"
@@ -97,45 +99,53 @@ def check_options(factory: type, overrides: Mapping[str, Any] | None, where: str
 
 
 def extraction_options(
-    max_image_size: int, num_threads: int, overrides: Mapping[str, Any] | None
+    max_image_size: int,
+    num_threads: int,
+    overrides: Mapping[str, Any] | None,
+    where: str = "features.extraction",
 ) -> pycolmap.FeatureExtractionOptions:
-    """SIFT extraction options (``overrides`` may hold any FeatureExtractionOptions key)."""
+    """SIFT extraction options (``overrides`` may hold any FeatureExtractionOptions key).
+
+    ``where`` names the overrides in errors (the config key they came from).
+    """
     opts = pycolmap.FeatureExtractionOptions()
     opts.max_image_size = int(max_image_size)
     opts.num_threads = int(num_threads)
-    return apply_options(opts, overrides, "colmap.extraction")
+    return apply_options(opts, overrides, where)
 
 
 def matching_options(
-    num_threads: int, overrides: Mapping[str, Any] | None
+    num_threads: int, overrides: Mapping[str, Any] | None, where: str = "matching.matching"
 ) -> pycolmap.FeatureMatchingOptions:
     opts = pycolmap.FeatureMatchingOptions()
     opts.num_threads = int(num_threads)
-    return apply_options(opts, overrides, "colmap.matching")
+    return apply_options(opts, overrides, where)
 
 
-def verification_options(overrides: Mapping[str, Any] | None) -> pycolmap.TwoViewGeometryOptions:
+def verification_options(
+    overrides: Mapping[str, Any] | None, where: str = "matching.verification"
+) -> pycolmap.TwoViewGeometryOptions:
     """Two-view verification options; its RANSAC is seeded (0) so that reruns verify alike.
 
     ``ransac.random_seed: -1`` in the overrides restores pycolmap's random seeding.
     """
     opts = pycolmap.TwoViewGeometryOptions()
     opts.ransac.random_seed = 0
-    return apply_options(opts, overrides, "colmap.verification")
+    return apply_options(opts, overrides, where)
 
 
 def reader_options(
-    camera_model: str, overrides: Mapping[str, Any] | None
+    camera_model: str, overrides: Mapping[str, Any] | None, where: str = "features.reader"
 ) -> pycolmap.ImageReaderOptions:
     opts = pycolmap.ImageReaderOptions()
     opts.camera_model = str(camera_model)
-    return apply_options(opts, overrides, "colmap.reader")
+    return apply_options(opts, overrides, where)
 
 
 def mapper_options(
     mapper: str, num_threads: int, overrides: Mapping[str, Any] | None, seed: int = -1
 ) -> pycolmap.IncrementalPipelineOptions | pycolmap.GlobalPipelineOptions:
-    """Pipeline options for ``mapper`` = "incremental" or "global"."""
+    """Pipeline options for ``mapper``: "incremental" or "global" (errors name mapping.MAPPER)."""
     if mapper == "incremental":
         opts: Any = pycolmap.IncrementalPipelineOptions()
     elif mapper == "global":
@@ -144,7 +154,7 @@ def mapper_options(
         raise ConfigError(f"option 'mapper' must be 'incremental' or 'global'; got {mapper!r}")
     opts.num_threads = int(num_threads)
     opts.random_seed = int(seed)
-    return apply_options(opts, overrides, f"colmap.{mapper}")
+    return apply_options(opts, overrides, f"mapping.{mapper}")
 
 
 CAMERA_MODES = {

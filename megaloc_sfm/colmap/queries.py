@@ -39,10 +39,67 @@ class QueryCamera:
     refine_focal: bool  # a guess: refine focal (and with refine_extra_params distortion)
 
 
+def find_queries(
+    queries: Path, query_images: Path | None = None
+) -> tuple[Path, list[str], dict[str, ListedCamera]]:
+    """``(image folder, query names, listed cameras)`` for ``--queries``.
+
+    ``queries`` is a folder of images (searched recursively), one image file (a
+    single query), or an hloc query list whose names are relative to
+    ``query_images`` (default: the list's folder). A list is checked in full
+    before any work: every named image exists and has the size the list gives.
+    """
+    from ..io.images import IMAGE_EXTENSIONS, list_images
+
+    if not queries.is_file():
+        qdir = Path(query_images) if query_images else queries
+        return qdir, list_images(qdir), {}
+    if queries.suffix.lower() in IMAGE_EXTENSIONS:
+        if query_images is not None:
+            raise QueryListError(
+                f"--queries {queries} is one image: --query-images goes with a query list only"
+            )
+        return queries.parent, [queries.name], {}
+    qlist = read_query_list(queries)
+    qdir = Path(query_images) if query_images else queries.parent
+    names = list(qlist)
+    list_images(qdir, names)  # checks the listed files exist
+    check_listed_sizes(qdir, qlist, queries)
+    return qdir, names, qlist
+
+
+def check_listed_sizes(qdir: Path, qlist: dict[str, ListedCamera], where: Path) -> None:
+    """Refuse (listing them) queries whose image is not the WIDTH x HEIGHT their line gives."""
+    from PIL import Image
+
+    wrong = []
+    for name, cam in qlist.items():
+        try:
+            with Image.open(qdir / name) as im:  # reads the header only
+                size = im.size
+        except OSError:
+            continue  # an unreadable image is reported by the descriptor stage
+        if size != (cam.width, cam.height):
+            wrong.append(f"{name} ({cam.width}x{cam.height} listed, {size[0]}x{size[1]} image)")
+    if wrong:
+        more = f" ... ({len(wrong) - 5} more)" if len(wrong) > 5 else ""
+        raise QueryListError(
+            f"{len(wrong)} query(ies) of {where} are not the size the list gives: "
+            f"{', '.join(wrong[:5])}{more}; correct WIDTH HEIGHT (and the intrinsics) in the list"
+        )
+
+
 def read_query_list(path: Path) -> dict[str, ListedCamera]:
     """Read ``name MODEL W H params...`` lines (hloc's query list with intrinsics)."""
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError:
+        raise QueryListError(
+            f"--queries {path} is neither a folder, an image nor a text query list; give a "
+            "folder of images, one image, or an hloc list 'name MODEL W H params...'"
+        ) from None
     out: dict[str, ListedCamera] = {}
-    for i, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for i, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -72,7 +129,9 @@ def read_query_list(path: Path) -> dict[str, ListedCamera]:
     return out
 
 
-def _make_camera(model: str, width: int, height: int, params: list[float], where: str):
+def _make_camera(
+    model: str, width: int, height: int, params: list[float], where: str
+) -> pycolmap.Camera:
     try:
         return pycolmap.Camera(model=model, width=width, height=height, params=params)
     except Exception as err:  # unknown model names raise plain exceptions in pycolmap

@@ -13,35 +13,33 @@ from __future__ import annotations
 
 import json
 import logging
-import time
-from collections.abc import Callable, Mapping, Sequence
+import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import pycolmap
 
-from ..config import ConfigError, merge_conf, save_yaml
-from ..errors import UserError
+from ..config import merge_conf, save_yaml
 from . import features, matching, reconstruction
-from .options import camera_mode, check_options
-from .retrieval_stages import check_retrieval_conf, megaloc_descriptors, megaloc_pairs
-from .state import StageState, file_signature, fingerprint
+from .checks import writable_folder
+from .retrieval_stages import megaloc_descriptors, megaloc_pairs
+from .runner import RUN_RECORD, OutputExistsError, Runner
+from .sfm_conf import RETRIEVALS, check_conf, default_conf, mapping_settings, pairs_name
+from .state import file_signature, fingerprint
+from .weights_id import recorded_weights, weights_identity
+
+__all__ = [
+    "RETRIEVALS",
+    "OutputExistsError",
+    "check_conf",
+    "default_conf",
+    "main",
+    "pairs_name",
+    "scan_images",
+]
 
 logger = logging.getLogger(__name__)
-
-RETRIEVALS = ("megaloc", "exhaustive", "sequential")
-
-default_conf: dict[str, Any] = {
-    "retrieval": "megaloc",  # megaloc | exhaustive | sequential (baselines without retrieval)
-    "num_pairs": 20,  # retrieved pairs per image (megaloc)
-    "sequential_overlap": 10,  # neighbours in name order (sequential)
-    "descriptors": {"preset": "megaloc", "conf": {}},  # megaloc_sfm.extract preset + overrides
-    "pairs": {},  # overrides for megaloc_sfm.pairs' conf
-    "features": features.default_conf,
-    "matching": matching.default_conf,
-    "mapping": reconstruction.default_conf,
-    "min_registered": 2,
-}
 
 DESCRIPTORS_NAME = "global-feats-megaloc.h5"
 DATABASE_NAME = "database.db"
@@ -51,42 +49,6 @@ CONFIG_NAME = "config.yaml"
 PLOT_NAME = "sfm-topdown.png"
 LOG_PREFIX = "pycolmap-"
 WORK_NAME = "mapper-work"
-RUN_RECORD = "run"  # the stages.json entry that owns the files of the run as a whole
-
-
-class OutputExistsError(UserError):
-    """An output file that this pipeline did not write (or cannot vouch for)."""
-
-
-def check_conf(conf: Mapping[str, Any]) -> None:
-    """Check names and every pycolmap override before any work (ConfigError naming it)."""
-    if conf["retrieval"] not in RETRIEVALS:
-        raise ConfigError(
-            f"option 'retrieval' must be one of {', '.join(RETRIEVALS)}; got {conf['retrieval']!r}"
-        )
-    if int(conf["num_pairs"]) < 1:
-        raise ConfigError(f"option 'num_pairs' must be at least 1; got {conf['num_pairs']}")
-    f, m, mp = conf["features"], conf["matching"], conf["mapping"]
-    features.device(f["device"], "features.device")
-    features.device(m["device"], "matching.device")
-    if conf["retrieval"] == "megaloc":
-        check_retrieval_conf(conf["descriptors"], conf["pairs"])
-    camera_mode(f["camera_mode"])
-    check_options(pycolmap.FeatureExtractionOptions, f["extraction"], "features.extraction")
-    check_options(pycolmap.ImageReaderOptions, f["reader"], "features.reader")
-    check_options(pycolmap.FeatureMatchingOptions, m["matching"], "matching.matching")
-    check_options(pycolmap.TwoViewGeometryOptions, m["verification"], "matching.verification")
-    if mp["mapper"] not in ("incremental", "global"):
-        raise ConfigError(
-            f"option 'mapping.mapper' must be incremental or global; got {mp['mapper']!r}"
-        )
-    check_options(pycolmap.IncrementalPipelineOptions, mp["incremental"], "mapping.incremental")
-    check_options(pycolmap.GlobalPipelineOptions, mp["global"], "mapping.global")
-
-
-def pairs_name(conf: Mapping[str, Any]) -> str:
-    return f"pairs-{conf['retrieval']}.txt"
-
 
 # settings that change how fast a stage runs, not what it writes: no rerun when they change
 _SPEED_ONLY = ("num_threads", "device")
@@ -97,74 +59,47 @@ def _settings(conf: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _images_key(image_dir: Path, names: Sequence[str]) -> list[Any]:
-    return [[*file_signature(image_dir / n)[1:], n] for n in names]
+    return [[*file_signature(image_dir / n), n] for n in names]
 
 
-class _Runner:
-    """Runs or skips stages, timing them, and refuses to replace foreign files."""
+def scan_images(
+    images: Path, outputs: Path, image_list: Path | Sequence[str] | None = None
+) -> list[str]:
+    """The images to reconstruct: ``image_list``, else every image under ``images``.
 
-    def __init__(self, outputs: Path, overwrite: bool) -> None:
-        self.state = StageState(outputs)
-        self.overwrite = overwrite
-        self.seconds: dict[str, float] = {}  # this run (0 for a skipped stage)
-        self.built: dict[str, float] = {}  # the run that built each output
-        self.skipped: list[str] = []
+    A scan leaves out what lies in ``outputs`` when that folder is inside
+    ``images`` (and this pipeline's own pictures and models wherever it is), so
+    that a run never takes its outputs (``sfm-topdown.png``) for photos.
+    """
+    from ..io.images import ImageListError, list_images
 
-    def foreign(self, plan: Mapping[str, Sequence[Path]]) -> list[Path]:
-        """The files in ``plan`` (stage -> files it writes) that exist but no run recorded."""
-        # a folder from before the run files were recorded: its stages.json vouches for them
-        legacy = bool(self.state.data) and RUN_RECORD not in self.state.data
-        return [
-            p
-            for name, paths in plan.items()
-            for p in paths
-            if p.exists() and not self.state.owns(name, p) and not (legacy and name == RUN_RECORD)
-        ]
+    names = list_images(images, image_list)
+    if image_list is not None:
+        return names
+    out, root = Path(os.path.realpath(outputs)), Path(os.path.realpath(images))
+    inside = out != root and out.is_relative_to(root)
+    own = [out / PLOT_NAME, out / SFM_NAME, out / WORK_NAME]
 
-    def check_foreign(self, plan: Mapping[str, Sequence[Path]]) -> list[Path]:
-        """Refuse (before anything is written) when a file of any stage is foreign.
+    def is_output(name: str) -> bool:
+        real = Path(os.path.realpath(images / name))
+        return (inside and real.is_relative_to(out)) or any(real.is_relative_to(p) for p in own)
 
-        Returns the foreign files (replaced, as ``overwrite`` allows).
-        """
-        found = self.foreign(plan)
-        if found and not self.overwrite:
-            more = f" (and {len(found) - 1} more: {', '.join(p.name for p in found[1:4])})"
-            raise OutputExistsError(
-                f"{found[0]} exists but no earlier megaloc-sfm run in this folder recorded it"
-                f"{more if len(found) > 1 else ''}; pass --overwrite to replace it or choose "
-                "another --outputs"
-            )
-        return found
-
-    def stage(
-        self,
-        name: str,
-        key: str,
-        outputs: Sequence[Path],
-        body: Callable[[], dict[str, Any]],
-        owns: Sequence[Path] | None = None,
-    ) -> dict[str, Any]:
-        """Run ``body`` unless ``name`` is recorded with ``key`` and ``outputs`` exist.
-
-        ``owns``: the files the stage writes (default ``outputs``; empty for a
-        stage that adds to an earlier stage's file). They are recorded as the
-        stage's before ``body`` runs, and the stage as done only after it
-        returns: an interrupted stage is redone by the next run.
-        """
-        if self.state.is_done(name, key, outputs):
-            logger.info("stage %s: up to date, skipped", name)
-            self.skipped.append(name)
-            self.seconds[name] = 0.0
-            self.built[name] = float(self.state.data[name].get("seconds", 0.0))
-            return dict(self.state.data[name].get("info", {}))
-        owns = list(outputs if owns is None else owns)
-        self.state.start(name, owns)
-        logger.info("stage %s ...", name)
-        tic = time.perf_counter()
-        info = body()
-        self.seconds[name] = self.built[name] = round(time.perf_counter() - tic, 3)
-        self.state.mark(name, key, owns=owns, info=info, seconds=self.seconds[name])
-        return info
+    left = [n for n in names if is_output(n)]
+    if not left:
+        return names
+    logger.info(
+        "leaving %d file(s) of the outputs folder %s out of the images: %s",
+        len(left),
+        outputs,
+        ", ".join(left[:5]) + (" ..." if len(left) > 5 else ""),
+    )
+    kept = [n for n in names if n not in set(left)]
+    if not kept:
+        raise ImageListError(
+            f"every image found in {images} lies in the outputs folder {outputs}; give the "
+            "photos' folder as --images and another --outputs"
+        )
+    return kept
 
 
 def main(
@@ -184,12 +119,11 @@ def main(
             registered (everything built so far is kept, summary included).
         WeightsError: MegaLoc weights not found (retrieval ``megaloc`` only).
     """
-    from ..io.images import list_images
-
     conf = merge_conf(default_conf, conf)
     check_conf(conf)
     images, outputs = Path(images), Path(outputs)
-    names = list_images(images, image_list)
+    writable_folder(outputs, "--outputs")
+    names = scan_images(images, outputs, image_list)
     retrieval = conf["retrieval"]
     desc_path = outputs / DESCRIPTORS_NAME
     pairs_path = outputs / pairs_name(conf)
@@ -199,7 +133,7 @@ def main(
     run_files = [outputs / n for n in (CONFIG_NAME, SUMMARY_NAME, PLOT_NAME)]
 
     # every stage's files are checked before anything is written
-    run = _Runner(outputs, overwrite)
+    run = Runner(outputs, overwrite)
     plan: dict[str, list[Path]] = {
         RUN_RECORD: run_files,
         "descriptors": [desc_path] if retrieval == "megaloc" else [],
@@ -208,34 +142,21 @@ def main(
         "mapping": [sfm_dir, work],
     }
     replaced = run.check_foreign(plan)
+    ident, known = (None, None)
+    if retrieval == "megaloc":  # missing weights: exit status 2 before anything is written
+        ident, known = weights_identity(weights, model, run.state.note("weights"))
     outputs.mkdir(parents=True, exist_ok=True)
     run.state.start(RUN_RECORD, run_files)
+    if known:
+        run.state.set_note("weights", known)
     save_yaml(conf, outputs / CONFIG_NAME)
     log_file = start_colmap_log(outputs)
     img_key = _images_key(images, names)
 
-    # 1. global descriptors (megaloc retrieval only)
-    desc_key = fingerprint({"d": conf["descriptors"], "w": str(weights), "img": img_key})
+    # 1. global descriptors (megaloc retrieval only), keyed on the weights' SHA-256
     if retrieval == "megaloc":
-        desc_conf_key = fingerprint({"d": conf["descriptors"], "w": str(weights)})
-        before = run.state.data.get("descriptors", {}).get("info", {}).get("conf_key")
-
-        def make_descriptors() -> dict[str, Any]:
-            # same settings: complete the file (new images, or those an interrupted run
-            # did not reach); other settings, or a foreign file replaced: start anew
-            fresh = (before is not None and before != desc_conf_key) or desc_path in replaced
-            info = megaloc_descriptors(
-                conf["descriptors"],
-                images,
-                names,
-                desc_path,
-                weights=weights,
-                model=model,
-                overwrite=fresh,
-            )
-            return {**info, "conf_key": desc_conf_key}
-
-        run.stage("descriptors", desc_key, [desc_path], make_descriptors)
+        _descriptors_stage(run, conf["descriptors"], images, names, desc_path, img_key,
+                           ident, desc_path in replaced, weights=weights, model=model)  # fmt: skip
 
     # 2. pairs
     pair_conf = {k: conf[k] for k in ("retrieval", "num_pairs", "sequential_overlap", "pairs")}
@@ -279,8 +200,8 @@ def main(
 
     match_info = run.stage("matching", match_key, [database], make_matches, owns=[])
 
-    # 5. mapping
-    map_key = fingerprint({"m": _settings(conf["mapping"]), "k": match_key})
+    # 5. mapping (keyed on the options of the mapper in use only)
+    map_key = fingerprint({"m": mapping_settings(conf["mapping"]), "k": match_key})
 
     def make_models() -> dict[str, Any]:
         _remove_tree(work)  # what an interrupted run left
@@ -290,10 +211,75 @@ def main(
         return {"models": counts}
 
     map_info = run.stage("mapping", map_key, [sfm_dir], make_models, owns=[sfm_dir, work])
+    return _finish(conf, run, names, outputs, pair_info, match_info, map_info, log_file)
 
+
+def _descriptors_stage(
+    run: Runner,
+    desc: Mapping[str, Any],
+    images: Path,
+    names: Sequence[str],
+    desc_path: Path,
+    img_key: list[Any],
+    ident: str | None,
+    replaced: bool,
+    *,
+    weights: str | Path | None,
+    model: Any | None,
+) -> None:
+    """MegaLoc descriptors into ``desc_path``, skipped when settings, images and weights agree.
+
+    ``ident``: the SHA-256 of the weights this run would use (None: unknown without
+    a download; then the weights the file records are taken as still current).
+    """
+    recorded = "" if replaced else recorded_weights(desc_path)
+    settings_key = fingerprint({"d": desc})
+    before = run.state.data.get("descriptors", {}).get("info", {}).get("settings_key")
+    other_weights = bool(ident and recorded and ident != recorded)
+    if other_weights:
+        logger.info(
+            "%s holds descriptors of other weights (sha256 %s..., now %s...): they are redone",
+            desc_path.name,
+            recorded[:12],
+            str(ident)[:12],
+        )
+
+    def key(w: str | None) -> str:
+        return fingerprint({"d": desc, "w": w or "", "img": img_key})
+
+    def make_descriptors() -> dict[str, Any]:
+        # same settings and weights: complete the file (new or changed images, or those an
+        # interrupted run did not reach); otherwise, or a foreign file replaced: start anew
+        fresh = replaced or other_weights or (before is not None and before != settings_key)
+        info = megaloc_descriptors(
+            desc, images, names, desc_path, weights=weights, model=model, overwrite=fresh, own=True
+        )
+        return {**info, "settings_key": settings_key}
+
+    run.stage(
+        "descriptors",
+        key(ident or recorded),
+        [desc_path],
+        make_descriptors,
+        final_key=lambda: key(recorded_weights(desc_path) or ident),
+    )
+
+
+def _finish(
+    conf: Mapping[str, Any],
+    run: Runner,
+    names: Sequence[str],
+    outputs: Path,
+    pair_info: Mapping[str, Any],
+    match_info: Mapping[str, Any],
+    map_info: Mapping[str, Any],
+    log_file: Path | None,
+) -> Path:
+    """Write ``summary.json`` (and the top-down plot); MappingError when the model falls short."""
+    sfm_dir = outputs / SFM_NAME
     summary: dict[str, Any] = {
         "images": len(names),
-        "retrieval": retrieval,
+        "retrieval": conf["retrieval"],
         "mapper": conf["mapping"]["mapper"],
         "models": map_info.get("models", []),
         "pairs": {
@@ -324,7 +310,7 @@ def main(
     if rec is None:
         raise reconstruction.MappingError(
             f"no model could be built from {len(names)} images ({match_info.get('verified')} "
-            f"verified pairs of {pair_info.get('pairs')}); outputs kept in {outputs}. Try "
+            f"verified pairs of {pair_info.get('pairs')} listed); outputs kept in {outputs}. Try "
             "retrieval: exhaustive, a larger --num or a larger --max-image-size"
         )
     need = int(conf["min_registered"])

@@ -1,13 +1,16 @@
 """Which stages are done: input fingerprints in a small JSON file beside the outputs.
 
 A stage is skipped when its outputs exist and its fingerprint (a hash of the
-stage settings and of every input file's name, size and mtime) equals the one
-recorded when it last finished. A stage that reruns makes the later ones rerun,
+stage settings and of every input file's size and mtime, never its path: the same
+files given by another spelling, or the folder moved, change nothing) equals the
+one recorded when it last finished. A stage that reruns makes the later ones rerun,
 because their inputs (its outputs) change.
 
 A stage is recorded as *started*, with the files it owns, before it writes
 them, and as finished (with its fingerprint) only after it returns: after an
 interruption a rerun knows those partial files are its own and redoes the stage.
+The files a stage owns accumulate: one it wrote under earlier settings (e.g. the
+pairs file of another retrieval) stays its own.
 """
 
 from __future__ import annotations
@@ -22,19 +25,23 @@ from typing import Any
 logger = logging.getLogger(__name__)
 
 STATE_NAME = "stages.json"
+NOTES = "_notes"  # the stages.json entry of what is no stage
 
 
 def file_signature(path: Path) -> list[Any]:
-    """``[name, size, mtime_ns]`` of a file, or ``[name, None, None]`` when it is missing."""
+    """``[size, mtime_ns]`` of a file, or ``[None, None]`` when it is missing.
+
+    The path itself is left out: a file is the same whichever way it is spelled.
+    """
     try:
-        st = path.stat()
+        st = Path(path).stat()
     except FileNotFoundError:
-        return [str(path), None, None]
-    return [str(path), st.st_size, st.st_mtime_ns]
+        return [None, None]
+    return [st.st_size, st.st_mtime_ns]
 
 
 def fingerprint(conf: Mapping[str, Any], files: Iterable[Path] = ()) -> str:
-    """SHA-1 of the settings (JSON, sorted keys) and the signatures of ``files``."""
+    """SHA-1 of the settings (JSON, sorted keys) and the signatures of ``files``, in order."""
     blob = json.dumps(
         {"conf": conf, "files": [file_signature(Path(f)) for f in files]},
         sort_keys=True,
@@ -77,14 +84,20 @@ class StageState:
         owned = entry.get("owns")
         return owned is None or Path(path).name in owned
 
+    def _owned(self, stage: str, owns: Iterable[Path]) -> list[str]:
+        """``owns`` (names) with every file that ``stage`` was recorded to own before."""
+        before = self.data.get(stage, {}).get("owns") or []
+        return sorted({*before, *(Path(p).name for p in owns)})
+
     def start(self, stage: str, owns: Iterable[Path]) -> None:
         """Record that ``stage`` is about to write ``owns`` (before it writes anything).
 
         The record is not "done": a rerun redoes the stage. The ``info`` of the
-        last finished run is kept (a stage may compare its settings with it).
+        last finished run is kept (a stage may compare its settings with it), and
+        so are the files the stage owned before.
         """
         info = dict(self.data.get(stage, {}).get("info", {}))
-        self.data[stage] = {"started": True, "owns": sorted(Path(p).name for p in owns)}
+        self.data[stage] = {"started": True, "owns": self._owned(stage, owns)}
         if info:
             self.data[stage]["info"] = info
         self._write()
@@ -92,11 +105,20 @@ class StageState:
     def mark(self, stage: str, key: str, owns: Iterable[Path] | None = None, **info: Any) -> None:
         """Record that ``stage`` finished (written at once, atomically)."""
         entry: dict[str, Any] = {"key": key, **info}
-        owned = owns if owns is not None else self.data.get(stage, {}).get("owns")
-        if owned is not None:
-            entry["owns"] = sorted(Path(p).name for p in owned)
+        if owns is not None or self.data.get(stage, {}).get("owns") is not None:
+            entry["owns"] = self._owned(stage, owns or [])
         self.data[stage] = entry
         self._write()
+
+    def note(self, name: str) -> dict[str, Any]:
+        """A value remembered between runs that is no stage (e.g. the weights' SHA-256)."""
+        return dict(self.data.get(NOTES, {}).get(name) or {})
+
+    def set_note(self, name: str, value: Mapping[str, Any]) -> None:
+        notes = self.data.setdefault(NOTES, {})
+        if notes.get(name) != dict(value):
+            notes[name] = dict(value)
+            self._write()
 
     def forget(self, stage: str) -> None:
         """Drop the record of ``stage``."""

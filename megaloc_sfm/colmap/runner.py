@@ -1,0 +1,122 @@
+"""Runs or skips megaloc-sfm's stages: timing, ownership of their files, "still working" logs."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from ..errors import UserError
+from .state import StageState
+
+logger = logging.getLogger(__name__)
+
+RUN_RECORD = "run"  # the stages.json entry that owns the files of the run as a whole
+HEARTBEAT_S = 60.0  # a stage still running logs so every this many seconds
+
+
+class OutputExistsError(UserError):
+    """An output file that this pipeline did not write (or cannot vouch for)."""
+
+
+class Heartbeat:
+    """Logs "stage NAME still running (N s)" every ``every`` seconds until stopped.
+
+    pycolmap's SIFT, matching and mapping release the GIL, so this thread keeps
+    logging while they work (their own progress goes to the pycolmap log file).
+    """
+
+    def __init__(self, name: str, every: float | None = None) -> None:
+        self.name = name
+        self.every = float(HEARTBEAT_S if every is None else every)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name=f"heartbeat-{name}", daemon=True)
+        self._tic = time.perf_counter()
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.every):
+            logger.info(
+                "stage %s still running (%.0f s)", self.name, time.perf_counter() - self._tic
+            )
+
+    def __enter__(self) -> Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+class Runner:
+    """Runs or skips stages, timing them, and refuses to replace foreign files."""
+
+    def __init__(self, outputs: Path, overwrite: bool) -> None:
+        self.state = StageState(outputs)
+        self.overwrite = overwrite
+        self.seconds: dict[str, float] = {}  # this run (0 for a skipped stage)
+        self.built: dict[str, float] = {}  # the run that built each output
+        self.skipped: list[str] = []
+
+    def foreign(self, plan: Mapping[str, Sequence[Path]]) -> list[Path]:
+        """The files in ``plan`` (stage -> files it writes) that exist but no run recorded."""
+        # a folder from before the run files were recorded: its stages.json vouches for them
+        legacy = bool(self.state.data) and RUN_RECORD not in self.state.data
+        return [
+            p
+            for name, paths in plan.items()
+            for p in paths
+            if p.exists() and not self.state.owns(name, p) and not (legacy and name == RUN_RECORD)
+        ]
+
+    def check_foreign(self, plan: Mapping[str, Sequence[Path]]) -> list[Path]:
+        """Refuse (before anything is written) when a file of any stage is foreign.
+
+        Returns the foreign files (replaced, as ``overwrite`` allows).
+        """
+        found = self.foreign(plan)
+        if found and not self.overwrite:
+            more = f" (and {len(found) - 1} more: {', '.join(p.name for p in found[1:4])})"
+            raise OutputExistsError(
+                f"{found[0]} exists but no earlier megaloc-sfm run in this folder recorded it"
+                f"{more if len(found) > 1 else ''}; pass --overwrite to replace it or choose "
+                "another --outputs"
+            )
+        return found
+
+    def stage(
+        self,
+        name: str,
+        key: str,
+        outputs: Sequence[Path],
+        body: Callable[[], dict[str, Any]],
+        owns: Sequence[Path] | None = None,
+        final_key: Callable[[], str] | None = None,
+    ) -> dict[str, Any]:
+        """Run ``body`` unless ``name`` is recorded with ``key`` and ``outputs`` exist.
+
+        ``owns``: the files the stage writes (default ``outputs``; empty for a
+        stage that adds to an earlier stage's file). They are recorded as the
+        stage's before ``body`` runs, and the stage as done only after it
+        returns: an interrupted stage is redone by the next run. ``final_key``:
+        the key to record, when the stage only knows it once done (default ``key``).
+        """
+        if self.state.is_done(name, key, outputs):
+            logger.info("stage %s: up to date, skipped", name)
+            self.skipped.append(name)
+            self.seconds[name] = 0.0
+            self.built[name] = float(self.state.data[name].get("seconds", 0.0))
+            return dict(self.state.data[name].get("info", {}))
+        owns = list(outputs if owns is None else owns)
+        self.state.start(name, owns)
+        logger.info("stage %s ...", name)
+        tic = time.perf_counter()
+        with Heartbeat(name):
+            info = body()
+        self.seconds[name] = self.built[name] = round(time.perf_counter() - tic, 3)
+        done_key = final_key() if final_key is not None else key
+        self.state.mark(name, done_key, owns=owns, info=info, seconds=self.seconds[name])
+        return info

@@ -1,0 +1,146 @@
+"""megaloc-localize refuses bad settings and inputs with one line, before any work.
+
+The reference here is a synthetic pycolmap model (no photos); every error is
+expected before descriptors are computed, so the weights are never looked for
+(a missing weights file would give exit status 2 instead of 1).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from megaloc_sfm.cli import localize as localize_cli
+from megaloc_sfm.colmap import pose_eval as pe
+
+ROOT = Path(__file__).resolve().parents[1]
+PHOTO = ROOT / "data" / "sacre_coeur" / "02928139_3448003521.jpg"
+
+
+@pytest.fixture
+def synthetic_reference(tmp_path: Path) -> Path:
+    """A 3-view synthetic model in megaloc-sfm's layout (``sfm/`` beside ``database.db``)."""
+    opts = pycolmap.SyntheticDatasetOptions()
+    opts.num_rigs, opts.num_cameras_per_rig, opts.num_frames_per_rig = 1, 1, 3
+    opts.num_points3D = 50
+    with pycolmap.Database.open(tmp_path / "database.db") as db:
+        rec = pycolmap.synthesize_dataset(opts, db)
+    (tmp_path / "sfm").mkdir()
+    rec.write(tmp_path / "sfm")
+    return tmp_path / "sfm"
+
+
+def _localize(reference: Path, queries: Path, output: Path, *extra: str) -> int:
+    return localize_cli.main(
+        ["--reference", str(reference), "--reference-images", str(reference.parent),
+         "--queries", str(queries), "--output", str(output),
+         "--weights", str(reference.parent / "nowhere.safetensors"), *extra]
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--num", "0"], "option 'num' must be an integer >= 1 (--num); got 0"),
+        (["--num", "0", "--fallback", "top1"], "option 'num' must be an integer >= 1"),
+        (["--num", "-3"], "option 'num' must be an integer >= 1"),
+        (["--ransac-threshold", "-1"], "option 'ransac_threshold' must be a finite number > 0"),
+        (["--set", "min_inliers=abc"], "option 'min_inliers' must be an integer"),
+        (["--set", "max_ratio=2"], "option 'max_ratio' must be a finite number > 0 and <= 1"),
+        (["--set", "refine_focal=1"], "option 'refine_focal' must be true or false"),
+        (["--set", "features.max_image_size=abc"], "'features.max_image_size' must be an integer"),
+        (["--set", "features.num_threads=x"], "option 'features.num_threads' must be an integer"),
+        (["--set", "features=3"], "option 'features' is a group of options"),
+        (["--set", "features.extraction.bogus=1"], "unknown pycolmap option 'features.extraction."),
+        (["--set", "features.extraction.sift.max_num_features=-5"], "max_num_features > 0"),
+        (["--set", "descriptors.conf.batch_size=abc"], "'descriptors.conf.batch_size' must be"),
+        (["--set", "descriptors.conf.foo=1"], "unknown option 'descriptors.conf.foo' (from --set)"),
+    ],
+)
+def test_bad_settings_are_one_line_before_any_work(
+    synthetic_reference: Path, tmp_path: Path, capsys, extra: list[str], message: str
+) -> None:
+    out = tmp_path / "run" / "poses.txt"
+    assert _localize(synthetic_reference, PHOTO.parent, out, *extra) == 1
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not out.parent.exists()
+
+
+def test_repeated_set_keeps_every_item() -> None:
+    args = localize_cli.build_parser().parse_args(
+        ["--set", "num=3", "--set", "features.max_image_size=500", "seed=4"]
+    )
+    conf = localize_cli.conf_from_args(args)
+    assert (conf["num"], conf["features"]["max_image_size"], conf["seed"]) == (3, 500, 4)
+
+
+def test_output_under_a_file_is_refused(synthetic_reference: Path, tmp_path: Path, capsys) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("the user's file")
+    assert _localize(synthetic_reference, PHOTO.parent, blocker / "poses.txt") == 1
+    err = capsys.readouterr().err
+    assert f"{blocker} is a file, not a folder" in err and "Traceback" not in err
+    assert blocker.read_text() == "the user's file"
+
+
+def test_queries_that_are_no_list_are_refused(
+    synthetic_reference: Path, tmp_path: Path, capsys
+) -> None:
+    binary = tmp_path / "queries.dat"
+    binary.write_bytes(bytes(range(256)) * 4)
+    assert _localize(synthetic_reference, binary, tmp_path / "poses.txt") == 1
+    err = capsys.readouterr().err
+    assert "is neither a folder, an image nor a text query list" in err, err
+    assert "Traceback" not in err
+
+
+def test_one_image_as_queries_is_one_query(
+    synthetic_reference: Path, tmp_path: Path, capsys
+) -> None:
+    """An image file given as --queries is read as that one query, not as a list; here the
+    run gets as far as the weights (exit status 2), past reading the queries."""
+    assert _localize(synthetic_reference, PHOTO, tmp_path / "poses.txt") == 2
+    err = capsys.readouterr().err
+    assert "nowhere.safetensors" in err and "UnicodeDecodeError" not in err, err
+
+
+def test_query_list_sizes_are_checked_first(
+    synthetic_reference: Path, tmp_path: Path, capsys
+) -> None:
+    qdir = tmp_path / "queries"
+    qdir.mkdir()
+    shutil.copy(PHOTO, qdir / "right.jpg")
+    shutil.copy(PHOTO, qdir / "wrong.jpg")
+    from PIL import Image
+
+    with Image.open(PHOTO) as im:
+        w, h = im.size
+    qlist = qdir / "list.txt"
+    qlist.write_text(
+        f"right.jpg SIMPLE_RADIAL {w} {h} 900 {w / 2} {h / 2} 0\n"
+        "wrong.jpg SIMPLE_RADIAL 640 480 500 320 240 0\n"
+    )
+    assert _localize(synthetic_reference, qlist, tmp_path / "poses.txt") == 1
+    err = capsys.readouterr().err
+    assert f"1 query(ies) of {qlist} are not the size the list gives" in err, err
+    assert f"wrong.jpg (640x480 listed, {w}x{h} image)" in err and "right.jpg" not in err
+
+
+def test_evaluation_file_is_valid_json_with_missing_poses(tmp_path: Path) -> None:
+    """A ground-truth query without an estimate has no finite error: null, not Infinity."""
+    gt = {n: (np.array([1.0, 0, 0, 0]), np.zeros(3)) for n in ("a.jpg", "b.jpg", "c.jpg")}
+    pe.write_poses(tmp_path / "gt.txt", gt)
+    pe.write_poses(tmp_path / "poses.txt", {"a.jpg": gt["a.jpg"]})
+    argv = ["--output", str(tmp_path / "poses.txt"), "--evaluate", str(tmp_path / "gt.txt")]
+    assert localize_cli.main(argv) == 0
+    text = (tmp_path / "poses_eval.json").read_text()
+    res = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert res["errors"]["b.jpg"] == [None, None] and res["errors"]["a.jpg"] == [0.0, 0.0]
+    assert res["median_translation_error"] is None and res["localized"] == 1

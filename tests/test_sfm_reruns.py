@@ -1,0 +1,127 @@
+"""What makes megaloc-sfm rerun a stage, and what must not (4 small Sacre Coeur photos, 640 px)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pycolmap
+import pytest
+from conftest import PYCOLMAP_THREADS, copy_images
+
+from megaloc_sfm.cli import sfm as sfm_cli
+from megaloc_sfm.colmap import features, matching
+from megaloc_sfm.config import merge_conf
+
+NAMES = [
+    "02928139_3448003521.jpg",
+    "10265353_3838484249.jpg",
+    "71295362_4051449754.jpg",
+    "93341989_396310999.jpg",
+]
+ALL_STAGES = ["pairs", "features", "matching", "mapping"]
+
+
+@pytest.fixture(scope="module")
+def small_images(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("small_images")
+    return copy_images(root, {n: f"sacre_coeur/{n}" for n in NAMES})
+
+
+def _run(images: Path | str, out: Path | str, *extra: str) -> int:
+    """Exhaustive pairs, SIFT at 640 px; registration thresholds that take all 4 photos in."""
+    thresholds = Path(out).parent / "thresholds.yaml"
+    thresholds.write_text(
+        "mapping:\n  incremental:\n    mapper:\n"
+        "      abs_pose_min_num_inliers: 15\n      abs_pose_min_inlier_ratio: 0.1\n"
+    )
+    argv = ["--images", str(images), "--outputs", str(out), "--config", str(thresholds)]
+    argv += ["--retrieval", "exhaustive", "--max-image-size", "640", "--threads", PYCOLMAP_THREADS]
+    return sfm_cli.main([*argv, *extra])
+
+
+def _summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_switching_retrieval_back_keeps_its_own_pairs_file(
+    small_images: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """exhaustive -> sequential -> exhaustive: the first pairs file is still the pipeline's."""
+    out = tmp_path / "out"
+    for retrieval in ("exhaustive", "sequential", "exhaustive"):
+        rc = _run(small_images, out, "--retrieval", retrieval, "--set", "sequential_overlap=3")
+        err = capsys.readouterr().err
+        assert rc == 0, err
+        assert "no earlier megaloc-sfm run" not in err
+        assert _summary(out)["retrieval"] == retrieval
+    assert _summary(out)["registered"] == 4
+    assert (out / "pairs-exhaustive.txt").is_file() and (out / "pairs-sequential.txt").is_file()
+
+
+def test_outputs_inside_the_images_folder_are_no_images(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The top-down plot a run leaves in its outputs is not taken for a photo by the next."""
+    images = copy_images(tmp_path / "photos", {n: f"sacre_coeur/{n}" for n in NAMES})
+    out = images / "reconstruction"
+    assert _run(images, out) == 0
+    printed = capsys.readouterr().out
+    assert f"plot: {out / 'sfm-topdown.png'}" in printed  # where the demo's picture is
+    assert (out / "sfm-topdown.png").is_file()
+    assert _run(images, out) == 0
+    s = _summary(out)
+    assert s["images"] == 4 and s["skipped"] == ALL_STAGES
+
+
+def test_same_files_spelled_otherwise_or_moved_rerun_nothing(
+    small_images: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    relative = os.path.relpath(small_images, tmp_path)
+    assert _run(relative, "out") == 0
+    assert _run(small_images, tmp_path / "out") == 0  # absolute paths
+    assert _summary(tmp_path / "out")["skipped"] == ALL_STAGES
+    (tmp_path / "out").rename(tmp_path / "moved")
+    assert _run(small_images, tmp_path / "moved") == 0
+    assert _summary(tmp_path / "moved")["skipped"] == ALL_STAGES
+    # an option of the mapper that is not in use changes nothing either
+    assert _run(small_images, tmp_path / "moved", "--set", "mapping.global.min_num_matches=30") == 0
+    s = _summary(tmp_path / "moved")
+    assert s["skipped"] == ALL_STAGES and s["registered"] == 4
+
+
+def test_pairs_without_matches_are_not_counted(tmp_path: Path) -> None:
+    """summary.json's matched/verified count pairs with matches / inliers, not rows."""
+    from PIL import Image
+
+    images = copy_images(tmp_path / "photos", {n: f"sacre_coeur/{n}" for n in NAMES[2:]})
+    Image.new("RGB", (400, 300), (128, 128, 128)).save(images / "blank.png")  # no keypoints
+    names = sorted(p.name for p in images.iterdir())
+    conf = merge_conf(features.default_conf, {"max_image_size": 400, "num_threads": 2})
+    db_path = features.extract_database(conf, images, tmp_path / "database.db", names)
+    pairs_path = matching.write_pairs(tmp_path / "pairs.txt", matching.exhaustive_pairs(names))
+    info = matching.match_database(matching.default_conf, db_path, pairs_path)
+    with pycolmap.Database.open(db_path) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        pairs = [(ids[a], ids[b]) for a, b in matching.exhaustive_pairs(names)]
+        with_matches = [p for p in pairs if len(db.read_matches(*p)) > 0]
+        with_inliers = [p for p in pairs if len(db.read_two_view_geometry(*p).inlier_matches) > 0]
+    assert info["pairs"] == 3
+    assert info["matched"] == len(with_matches) == 1  # the two photos; none with the blank
+    assert info["verified"] == len(with_inliers) <= 1
+
+
+def test_stage_state_keeps_every_file_a_stage_wrote(tmp_path: Path) -> None:
+    from megaloc_sfm.colmap.state import StageState
+
+    st = StageState(tmp_path)
+    st.start("pairs", [tmp_path / "pairs-exhaustive.txt"])
+    st.mark("pairs", "k1")
+    st.start("pairs", [tmp_path / "pairs-sequential.txt"])
+    st.mark("pairs", "k2", owns=[tmp_path / "pairs-sequential.txt"])
+    again = StageState(tmp_path)
+    assert again.owns("pairs", tmp_path / "pairs-exhaustive.txt")
+    assert again.owns("pairs", tmp_path / "pairs-sequential.txt")
+    assert not again.owns("pairs", tmp_path / "pairs-megaloc.txt")
