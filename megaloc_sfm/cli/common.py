@@ -24,6 +24,18 @@ def add_common_args(parser: argparse.ArgumentParser, weights: bool = True) -> No
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
+def add_set_arg(parser: argparse.ArgumentParser, example: str, what: str = "config") -> None:
+    """``--set KEY=VALUE ...``, repeatable (``--set a=1 --set b=2`` keeps both)."""
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        action="extend",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"{what} overrides, e.g. {example} (may be repeated)",
+    )
+
+
 # Libraries that log chatter at INFO/DEBUG (faiss's loader lists the CPU variants it tried).
 QUIET_LOGGERS = ("faiss", "h5py", "PIL", "matplotlib", "urllib3", "httpx", "filelock", "fsspec")
 

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .common import add_common_args, run
+from .common import add_common_args, add_set_arg, run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,15 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="GT_POSES",
         help="ground-truth poses (same format): print the share within each threshold",
     )
-    p.add_argument(
-        "--set",
-        nargs="*",
-        action="extend",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config overrides, e.g. features.extraction.sift.max_num_features=4096 (may be "
-        "repeated)",
-    )
+    add_set_arg(p, "features.extraction.sift.max_num_features=4096")
     p.add_argument(
         "--overwrite",
         action="store_true",

@@ -14,7 +14,7 @@ from pathlib import Path
 from .. import pairs as stage
 from ..config import parse_dotlist
 from ..errors import UserError
-from .common import add_common_args, run
+from .common import add_common_args, add_set_arg, run
 
 logger = logging.getLogger("megaloc_sfm.cli.pairs")
 
@@ -90,14 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     eng.add_argument("--memory-budget", type=float, default=512, help="MB per score block")
     eng.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
-    p.add_argument(
-        "--set",
-        nargs="*",
-        action="extend",
-        default=[],
-        metavar="KEY=VALUE",
-        help="pairs conf overrides (repeatable)",
-    )
+    add_set_arg(p, "min_score=0.3", "pairs conf")
     p.add_argument(
         "--visualize",
         type=Path,

@@ -8,7 +8,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from .common import add_common_args, run
+from .common import add_common_args, add_set_arg, run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,15 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mapper", choices=["incremental", "global"], default=None)
     p.add_argument("--min-registered", type=int, default=None, help="fail below this many images")
     p.add_argument("--threads", type=int, default=None, help="pycolmap threads (-1: all cores)")
-    p.add_argument(
-        "--set",
-        nargs="*",
-        action="extend",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config overrides, e.g. mapping.incremental.mapper.init_min_num_inliers=50 "
-        "(may be repeated)",
-    )
+    add_set_arg(p, "mapping.incremental.mapper.init_min_num_inliers=50")
     p.add_argument("--overwrite", action="store_true", help="replace files no run recorded")
     add_common_args(p, weights=True)
     return p
@@ -84,14 +76,14 @@ def user_conf(
     source); then they are combined, so that both may fill the same open slot
     (e.g. pycolmap options under ``matching.verification``).
     """
-    from ..config import load_yaml, parse_dotlist
+    from ..config import deep_update, load_yaml, parse_dotlist
 
     from_file = load_yaml(config) if config else {}
     from_set = parse_dotlist(list(dotlist))
     schema = _schema(default)
     _check_source(schema, from_file, f"in {config}")
     _check_source(schema, from_set, "(from --set)")
-    return merge_user_conf(default, _deep_update(from_file, from_set), "")
+    return merge_user_conf(default, deep_update(from_file, from_set), "")
 
 
 def _schema(default: Mapping[str, Any]) -> dict[str, Any]:
@@ -122,16 +114,6 @@ def _check_source(schema: Mapping[str, Any], override: Mapping[str, Any], source
         groups(schema, merged)
     except ConfigError as err:
         raise ConfigError(f"{err} {source}") from None
-
-
-def _deep_update(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in top.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
-            out[key] = _deep_update(out[key], value)
-        else:
-            out[key] = value
-    return out
 
 
 def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:

@@ -17,7 +17,7 @@ import pycolmap
 import torch
 from tqdm import tqdm
 
-from ..config import merge_conf
+from ..config import deep_update, merge_conf
 from ..errors import UserError
 from . import features
 from .checks import boolean, groups, integer, number, writable_file
@@ -320,19 +320,9 @@ def reference_features(reference: Path, feat: Mapping[str, Any]) -> dict[str, An
         out["max_image_size"] = integer(size, f"features.max_image_size in {cfg}", -1)
     ref_ext = ref.get("extraction") or {}
     check_options(pycolmap.FeatureExtractionOptions, ref_ext, f"features.extraction in {cfg}")
-    out["extraction"] = _deep_update(ref_ext, out.get("extraction") or {})
+    out["extraction"] = deep_update(ref_ext, out.get("extraction") or {})
     opts = extraction_options(out["max_image_size"], out["num_threads"], out["extraction"])
     pycolmap_check(opts, "features.extraction (over the reference's)")
-    return out
-
-
-def _deep_update(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in top.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
-            out[key] = _deep_update(out[key], value)
-        else:
-            out[key] = value
     return out
 
 
