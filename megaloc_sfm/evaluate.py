@@ -129,16 +129,6 @@ def _output_free(path: Path, overwrite: bool, what: str) -> None:
         raise EvaluationError(f"{what} {path} already exists; pass --overwrite to replace it")
 
 
-def _clear_predictions(folder: Path) -> None:
-    """Remove an earlier run's pictures and table from ``folder`` (``--overwrite``)."""
-    old = [*folder.glob("*.png"), folder / "predictions.tsv"]
-    old = [p for p in old if p.is_file()]
-    for p in old:
-        p.unlink()
-    if old:
-        logger.info("removed %d file(s) of an earlier run from %s", len(old), folder)
-
-
 def write_predictions(
     path: Path,
     query_names: Sequence[str],
@@ -197,9 +187,10 @@ def evaluate(
     if pconf["num"] > 0:
         if predictions_dir is None:
             raise EvaluationError("pictures asked for but no predictions folder given")
+        from .io.pictures import check_picture_folder
+
         predictions_dir = Path(predictions_dir)
-        if predictions_dir.is_file():
-            raise EvaluationError(f"the predictions folder {predictions_dir} is a file")
+        check_picture_folder(predictions_dir, [database_dir, query_dir], "--predictions-dir")
         _output_free(predictions_dir, overwrite, "predictions folder")
     db_names = list_images(database_dir)
     q_names = list_images(query_dir)
@@ -266,12 +257,14 @@ def evaluate(
         assert predictions_dir is not None
         order = sel[first[sel] != 0] if pconf["failures_only"] else sel
         chosen = order[: int(pconf["num"])].tolist()
+        from .io.pictures import clear_pictures, record_pictures
+
         predictions_dir.mkdir(parents=True, exist_ok=True)
-        _clear_predictions(predictions_dir)  # no stale picture may pass for this run's
+        clear_pictures(predictions_dir)  # the pictures an earlier run recorded, nothing else
         write_predictions(
             predictions_dir / "predictions.tsv", q_names, db_names, indices, scores, gt.positives
         )
-        save_retrieval_rows(
+        drawn = save_retrieval_rows(
             query_dir,
             q_names,
             database_dir,
@@ -284,6 +277,7 @@ def evaluate(
             k=int(pconf["k"]),
             tile_height=int(pconf["tile_height"]),
         )
+        record_pictures(predictions_dir, drawn)
         result["predictions"] = {"dir": str(predictions_dir), "pictures": len(chosen)}
     return result
 

@@ -179,7 +179,7 @@ def run(
         if world > 1:
             precheck(output, cheap)
         if model is None and not pending(out, image_dir, names, output if world > 1 else None):
-            return _nothing_to_do(conf, out, names, weights)
+            return _nothing_to_do(conf, out if out.is_file() else output, names, weights)
     if model is None:
         from .weights import load_megaloc
 
@@ -254,13 +254,15 @@ def pending(
     ``merged`` (a torchrun rank's earlier merged file), its names count as done too.
     """
     output, image_dir = Path(output), Path(image_dir)
-    if not output.is_file() or journal_dir(output).exists():
+    files = [f for f in (Path(merged) if merged else None, output) if f is not None and f.is_file()]
+    if not files or journal_dir(output).exists():
         return list(names)
+    done: set[str] = set()
+    recorded: dict[str, tuple[int, int]] = {}
     try:
-        done, recorded = set(list_names(output)), read_fingerprints(output)
-        if merged is not None and Path(merged).is_file():
-            done |= set(list_names(merged))
-            recorded = {**read_fingerprints(merged), **recorded}
+        for f in files:  # the output's entries last: they are the newer
+            done |= set(list_names(f))
+            recorded.update(read_fingerprints(f))
     except DescriptorFileError:
         return list(names)  # the writer reports it
     current = {n: fingerprint(image_dir / n) for n in names}

@@ -24,7 +24,7 @@ from .config import merge_conf
 from .errors import UserError
 from .extract_env import ExtractError, check_output
 from .extract_io import check_compatible, journal_dir, merge_attrs
-from .io.h5 import DESCRIPTOR_KEY, list_names, read_attrs, write_attrs
+from .io.h5 import DESCRIPTOR_KEY, FINGERPRINT_KEYS, list_names, read_attrs, write_attrs
 
 logger = logging.getLogger(__name__)
 
@@ -161,27 +161,31 @@ def main(
 
 
 def _copy(src: Path, out: h5py.File, where: dict[str, Path], atol: float) -> None:
+    """Add the entries of ``src`` to ``out``; ``where``: name -> the file it came from.
+
+    A name already there is checked: the same descriptor (within ``atol``) is kept; a
+    different one replaces it when the two entries record different source files (the
+    image changed and this entry describes the newer file, by modification time), else
+    the merge is refused.
+    """
     names = list_names(src)
     with h5py.File(src, "r") as fd:
         for name in names:
             grp = fd[name]
             vec = grp[DESCRIPTOR_KEY][()]
             if name in where:
-                old = out[name][DESCRIPTOR_KEY][()]
-                tol = atol + (1e-3 if np.float16 in (old.dtype, vec.dtype) else 0.0)
-                if old.shape != vec.shape or not np.allclose(
-                    old.astype(np.float32), vec.astype(np.float32), rtol=0, atol=tol
-                ):
-                    diff = (
-                        float(np.abs(old.astype(np.float32) - vec.astype(np.float32)).max())
-                        if old.shape == vec.shape
-                        else "shape"
-                    )
+                if _same_vector(out[name][DESCRIPTOR_KEY][()], vec, atol):
+                    continue
+                newer = _newer_source(out[name].attrs, grp.attrs)
+                if newer is None:
                     raise MergeError(
                         f"'{name}' is in {where[name]} and {src} with different descriptors "
-                        f"(max difference {diff}); remove it from one of them"
+                        "of the same image file; remove it from one of them"
                     )
-                continue
+                if not newer:
+                    continue  # the entry already merged describes the newer file
+                logger.info("%s: %s describes a newer version of the image; it is kept", name, src)
+                del out[name]
             dst = out.require_group(name)
             for k, v in grp.attrs.items():  # e.g. the source fingerprint
                 dst.attrs[k] = v
@@ -189,3 +193,22 @@ def _copy(src: Path, out: h5py.File, where: dict[str, Path], atol: float) -> Non
             if "image_size" in grp:
                 dst.create_dataset("image_size", data=grp["image_size"][()])
             where[name] = src
+
+
+def _same_vector(old: np.ndarray, vec: np.ndarray, atol: float) -> bool:
+    tol = atol + (1e-3 if np.float16 in (old.dtype, vec.dtype) else 0.0)
+    return old.shape == vec.shape and np.allclose(
+        old.astype(np.float32), vec.astype(np.float32), rtol=0, atol=tol
+    )
+
+
+def _newer_source(old: Mapping[str, Any], new: Mapping[str, Any]) -> bool | None:
+    """Whether ``new`` describes a newer version of the image file than ``old``.
+
+    From the recorded source modification times (``FINGERPRINT_KEYS``); None when they
+    are missing or equal (one file with two descriptors: a conflict).
+    """
+    if not all(k in old and k in new for k in FINGERPRINT_KEYS):
+        return None
+    a, b = (int(old[FINGERPRINT_KEYS[1]]), int(new[FINGERPRINT_KEYS[1]]))
+    return None if a == b else b > a

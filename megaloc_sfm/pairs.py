@@ -70,13 +70,41 @@ def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
     if out["precision"] not in ("fp32", "bf16"):
         raise ConfigError(f"conf.precision must be 'fp32' or 'bf16', not {out['precision']!r}")
     check_device_name(out["device"])
-    if out["min_score"] is not None and not np.isfinite(float(out["min_score"])):
-        raise ConfigError(f"conf.min_score must be a finite number, not {out['min_score']!r}")
-    if int(out["num"]) < 0 or int(out["sequential"]) < 0:
-        raise ConfigError("conf.num and conf.sequential must be >= 0")
+    for key, low in (("num", 0), ("sequential", 0), ("nprobe", 1)):
+        out[key] = _integer(out[key], key, low)
+    out["memory_budget_mb"] = _number(out["memory_budget_mb"], "memory_budget_mb", positive=True)
+    if out["min_score"] is not None:
+        out["min_score"] = _number(out["min_score"], "min_score")
+    if out["unique"] not in (None, True, False):
+        raise ConfigError(f"conf.unique must be true, false or null, not {out['unique']!r}")
     if int(out["num"]) == 0 and int(out["sequential"]) == 0:
         raise ConfigError("nothing to do: conf.num and conf.sequential are both 0")
     return out
+
+
+def _integer(value: Any, key: str, low: int) -> int:
+    """``value`` as an int >= ``low`` (``2.0`` is 2; ``2.5``, ``"abc"`` are refused)."""
+    try:
+        number = float(value)
+        ok = not isinstance(value, bool) and number.is_integer() and number >= low
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ConfigError(f"conf.{key} must be an integer >= {low}, not {value!r}")
+    return int(number)
+
+
+def _number(value: Any, key: str, positive: bool = False) -> float:
+    """``value`` as a finite float (> 0 with ``positive``)."""
+    try:
+        number = float(value)
+        ok = not isinstance(value, bool) and np.isfinite(number) and (number > 0 or not positive)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        kind = "a finite number > 0" if positive else "a finite number"
+        raise ConfigError(f"conf.{key} must be {kind}, not {value!r}")
+    return number
 
 
 def output_name(conf: Mapping[str, Any]) -> str:

@@ -317,3 +317,18 @@ def test_utm_named_set_end_to_end(tmp_path: Path, data_dir: Path, fill_rule_mode
     conf["positive_dist"] = 5.0
     with pytest.raises(EvaluationError, match="no query has a positive"):
         evaluate(conf, db_dir, q_dir, cache_dir=tmp_path / "cache", model=fill_rule_model)
+
+
+def test_predictions_folder_inside_the_photos_is_refused(tmp_path: Path, data_dir: Path) -> None:
+    """Pictures never go among the photos, and --overwrite deletes only recorded pictures."""
+    from megaloc_sfm.io.pictures import PictureFolderError
+
+    db_dir, q_dir = tmp_path / "db", tmp_path / "q"
+    for d in (db_dir, q_dir):
+        d.mkdir()
+        Image.open(data_dir / "corridor" / "ref" / "0000000.jpg").save(d / "0000000.png")
+    conf = {"predictions": {"num": 1}}
+    for folder in (db_dir, q_dir / "pictures"):
+        with pytest.raises(PictureFolderError, match="inside the image folder"):
+            evaluate(conf, db_dir, q_dir, predictions_dir=folder, overwrite=True)
+    assert (db_dir / "0000000.png").is_file()

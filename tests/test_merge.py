@@ -114,10 +114,18 @@ def test_merge_cli_joins_the_shards(sharded, tmp_path: Path, capsys) -> None:
     assert read_descriptors(merged)[0] == names
 
 
-def test_rank_skips_names_of_the_merged_file(sharded, tmp_path: Path, fill_rule_model) -> None:
+def test_rank_skips_names_of_the_merged_file(
+    sharded, tmp_path: Path, fill_rule_model, monkeypatch
+) -> None:
     images, out, _, info = sharded
     merged = tmp_path / "feats.h5"
     merge(None, [shard_path(out, 0, 2), shard_path(out, 1, 2)], merged)
+    # without its shard, a rank whose images are all in the merged file loads no model
+    monkeypatch.delenv("MEGALOC_WEIGHTS", raising=False)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    bare = run(CONF, images, merged, shard=(0, 2))
+    assert bare.skipped == sorted(SOURCES)[0::2] and not bare.extracted
+    assert not shard_path(merged, 0, 2).exists()
     report = run(CONF, images, merged, model=fill_rule_model, weights_info=info, shard=(1, 2))
     assert report.extracted == [] and report.skipped == sorted(SOURCES)[1::2]
     assert report.output == shard_path(merged, 1, 2)
@@ -169,6 +177,15 @@ def test_merge_refusals(sharded, tmp_path: Path) -> None:
     with pytest.raises(MergeError, match=f"'{name}' is in"):
         merge(None, [s0, dup], target)
     assert not target.exists() and not target.with_name("m.h5.merge.tmp").exists()
+    # ... unless the entries describe two versions of the image file: the newer one is kept
+    changed = read_descriptors(dup, [name])[1][0]
+    for shift, want in ((+1, changed), (-1, read_descriptors(s0, [name])[1][0])):
+        with h5py.File(s0, "r") as src, h5py.File(dup, "a") as fd:
+            fd[name].attrs["source_mtime_ns"] = int(src[name].attrs["source_mtime_ns"]) + shift
+        merge(None, [s0, dup], target, overwrite=True)
+        np.testing.assert_array_equal(read_descriptors(target, [name])[1][0], want)
+        assert list_names(target) == sorted(SOURCES)
+    target.unlink()
 
     # an unfinished shard, an incomplete shard set, a missing file
     journal_dir(s1).mkdir()

@@ -396,6 +396,18 @@ def test_visualize_without_images_is_refused_before_writing(scene, capsys):
     assert cli([*argv, "--min-score", "nan"]) == 1
     assert "min_score must be a finite number" in capsys.readouterr().err
     assert not out.exists()
+    for bad, message in (
+        (["--set", "num=abc"], "conf.num must be an integer >= 0, not 'abc'"),
+        (["--set", "num=2.5"], "conf.num must be an integer >= 0, not 2.5"),
+        (["--set", "unique=maybe"], "conf.unique must be true, false or null"),
+        (["--memory-budget", "nan"], "conf.memory_budget_mb must be a finite number > 0"),
+        (["--memory-budget", "0"], "conf.memory_budget_mb must be a finite number > 0"),
+        (["--set", "min_score=abc"], "conf.min_score must be a finite number, not 'abc'"),
+    ):
+        assert cli([*argv, *bad]) == 1
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err
+    assert not out.exists()
 
 
 def test_repeated_set_keeps_every_override(scene, capsys):

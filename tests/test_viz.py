@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -276,7 +277,7 @@ def test_viz_cli_rows_and_matrix(tmp_path: Path, data_dir: Path, capsys) -> None
         == 0
     )
     # rows draws rows only (the matrix is `megaloc-viz matrix`), straight into --output
-    assert sorted(p.name for p in both.iterdir()) == [
+    assert sorted(p.name for p in both.glob("*.png")) == [
         viz.picture_name(0, names[0]),
         viz.picture_name(1, names[1]),
     ]
@@ -299,3 +300,15 @@ def test_viz_cli_rows_and_matrix(tmp_path: Path, data_dir: Path, capsys) -> None
     assert "must be a PNG file path, not a folder" in capsys.readouterr().err
     assert main([*argv[:-1], str(tmp_path / "m.png"), "--overwrite"]) == 1
     assert "must be a folder for the pictures, not a file" in capsys.readouterr().err
+    # --overwrite removes the pictures it recorded only; the photo folder itself is refused
+    (out / "mine.png").write_bytes(b"a picture of the user's")
+    assert main([*argv, "--num-queries", "2", "--overwrite"]) == 0
+    assert (out / "mine.png").is_file() and len(list(out.glob("*.png"))) == 3
+    photos = tmp_path / "photos"
+    shutil.copytree(root, photos)
+    before = sorted(photos.iterdir())
+    inside = ["rows", "--images", str(photos), "--descriptors", str(h5), "--overwrite"]
+    for target in (photos, photos / "pictures"):
+        assert main([*inside, "--output", str(target)]) == 1
+        assert "inside the image folder" in capsys.readouterr().err
+    assert sorted(photos.iterdir()) == before

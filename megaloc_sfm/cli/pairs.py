@@ -146,8 +146,11 @@ def _extract(
 def _visualize(args: argparse.Namespace, pairs_path: Path, descriptors: Path | None) -> None:
     """Hook to megaloc_sfm.viz: retrieval rows for a sample of queries and the pair matrix."""
     from .. import viz
+    from ..io.pictures import clear_pictures, record_pictures
 
+    clear_pictures(args.visualize)  # only the pictures an earlier run recorded
     written = viz.visualize_pairs(pairs_path, args.images, args.visualize, descriptors=descriptors)
+    record_pictures(args.visualize, written)
     logger.info("Drew %d picture(s) in %s", len(written), args.visualize)
 
 
@@ -173,8 +176,12 @@ def body(args: argparse.Namespace) -> int:
         raise UserError("give --images DIR (extracts what is missing) or --descriptors FILE.h5")
     if args.image_list is not None and args.images is None:
         raise UserError("--image-list needs --images")
-    if args.visualize is not None and args.images is None:
-        raise UserError("--visualize needs --images (the pictures to draw)")
+    if args.visualize is not None:
+        if args.images is None:
+            raise UserError("--visualize needs --images (the pictures to draw)")
+        from ..io.pictures import check_picture_folder
+
+        check_picture_folder(args.visualize, [args.images], "--visualize")
     conf = _pairs_conf(args)
     paths = _descriptor_path(args)
     descriptors = paths[0] if paths else None

@@ -66,20 +66,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _free(path: Path, overwrite: bool, folder: bool) -> None:
-    """Refuse an existing output unless ``overwrite``; a picture folder is then emptied of PNGs.
+def _free(args: argparse.Namespace) -> None:
+    """Refuse an existing output unless ``--overwrite``; check a rows folder against the photos.
 
-    ``folder``: the output is a folder of pictures (rows), else one PNG file.
+    A rows ``--output`` is a folder of pictures (never the ``--images`` folder or inside it),
+    the others one PNG file.
     """
-    if folder and path.is_file():
-        raise VizError(f"--output must be a folder for the pictures, not a file: {path}")
-    if not folder and path.is_dir():
+    from ..io.pictures import check_picture_folder
+
+    path, folder = args.output, args.what == "rows"
+    if folder:
+        check_picture_folder(path, [args.images], "--output")
+    elif path.is_dir():
         raise VizError(f"--output must be a PNG file path, not a folder: {path}")
-    if path.exists() and not overwrite and (path.is_file() or any(path.iterdir())):
+    if path.exists() and not args.overwrite and (path.is_file() or any(path.iterdir())):
         raise VizError(f"{path} already exists; pass --overwrite to replace it")
-    if folder and path.is_dir():  # --overwrite: no stale picture may pass for this run's
-        for old in path.glob("*.png"):
-            old.unlink()
 
 
 def _rows_from_descriptors(args: argparse.Namespace) -> list[Path]:
@@ -126,8 +127,13 @@ def _body(args: argparse.Namespace) -> int:
         ):
             if value < low:
                 raise VizError(f"{option} must be at least {low}, got {value}")
-    _free(args.output, args.overwrite, folder=args.what == "rows")
+    if args.what == "rows" and args.pairs is None and args.descriptors is None:
+        raise VizError("megaloc-viz rows needs --descriptors and/or --pairs")
+    _free(args)
     if args.what == "rows":
+        from ..io.pictures import clear_pictures, record_pictures
+
+        clear_pictures(args.output)  # only the pictures an earlier run recorded
         if args.pairs is not None:
             written = viz.save_pair_rows(
                 args.pairs,
@@ -138,10 +144,9 @@ def _body(args: argparse.Namespace) -> int:
                 k=args.k,
                 tile_height=args.tile_height,
             )
-        elif args.descriptors is not None:
-            written = _rows_from_descriptors(args)
         else:
-            raise VizError("megaloc-viz rows needs --descriptors and/or --pairs")
+            written = _rows_from_descriptors(args)
+        record_pictures(args.output, written)
         print(f"wrote {len(written)} picture(s) to {args.output}")
     elif args.what == "matrix":
         print(f"wrote {viz.plot_pair_matrix(args.pairs, args.output)}")

@@ -1,0 +1,71 @@
+"""Folders of pictures that a command writes and, with ``--overwrite``, replaces.
+
+A command records the pictures it writes in ``FOLDER/.megaloc-pictures`` (one
+path per line, relative to the folder). ``--overwrite`` then deletes exactly the
+pictures that a previous run recorded, never another file, so a folder given by
+mistake (the photos themselves) loses nothing; and a picture folder that is, or
+lies inside, an image folder being read is refused before any work.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from ..errors import UserError
+
+logger = logging.getLogger(__name__)
+
+MANIFEST = ".megaloc-pictures"
+
+
+class PictureFolderError(UserError, ValueError):
+    """A picture folder that cannot be used (a file, or inside the images being read)."""
+
+
+def check_picture_folder(folder: Path, sources: Sequence[Path], option: str) -> None:
+    """Refuse a picture ``folder`` that is a file, or is or lies inside one of ``sources``."""
+    folder = Path(folder)
+    if folder.is_file():
+        raise PictureFolderError(
+            f"{option} must be a folder for the pictures, not a file: {folder}"
+        )
+    real = Path(os.path.realpath(folder))
+    for src in sources:
+        root = Path(os.path.realpath(src))
+        if real == root or real.is_relative_to(root):
+            raise PictureFolderError(
+                f"{option} {folder} is inside the image folder {src}: the pictures would be "
+                "mixed with the photos (and read as photos next time); choose another folder"
+            )
+
+
+def clear_pictures(folder: Path) -> int:
+    """Delete the pictures that earlier runs recorded in ``folder``; returns how many."""
+    manifest = Path(folder) / MANIFEST
+    if not manifest.is_file():
+        return 0
+    gone = 0
+    for line in manifest.read_text().splitlines():
+        rel = Path(line.strip())
+        if not line.strip() or rel.is_absolute() or ".." in rel.parts:
+            continue  # only paths this module wrote: relative, inside the folder
+        path = Path(folder) / rel
+        if path.is_file():
+            path.unlink()
+            gone += 1
+    manifest.unlink()
+    if gone:
+        logger.info("removed %d picture(s) of an earlier run from %s", gone, folder)
+    return gone
+
+
+def record_pictures(folder: Path, paths: Sequence[Path]) -> None:
+    """Add ``paths`` (written inside ``folder``) to its record of pictures."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    rels = [Path(os.path.relpath(p, folder)).as_posix() for p in paths]
+    with open(folder / MANIFEST, "a") as f:
+        f.writelines(f"{r}\n" for r in rels if not r.startswith("../"))
