@@ -73,6 +73,9 @@ def test_outputs_inside_the_images_folder_are_no_images(
     assert _run(images, out) == 0
     s = _summary(out)
     assert s["images"] == 4 and s["skipped"] == ALL_STAGES
+    # nor by a second run with its outputs elsewhere in the images folder
+    assert _run(images, images / "second") == 0
+    assert _summary(images / "second")["images"] == 4
 
 
 def test_same_files_spelled_otherwise_or_moved_rerun_nothing(

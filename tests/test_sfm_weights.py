@@ -95,6 +95,25 @@ def test_descriptors_follow_the_weights_not_their_path(
     assert StageState(out).note("weights")["sha256"] == now  # hashed once, then remembered
     assert sfm_cli.main(argv) == 0
     assert _skipped(out) == ["descriptors", "pairs", "features", "matching", "mapping"]
+    # a setting that changes only the speed of the extraction reruns nothing
+    assert sfm_cli.main([*argv, "--set", "descriptors.conf.batch_size=1"]) == 0
+    assert _skipped(out) == ["descriptors", "pairs", "features", "matching", "mapping"]
+
+    # localizing against this run with copies of its photos (other modification times) leaves
+    # the run's descriptor file alone: the reference images are described in the model folder
+    copies = tmp_path / "copies"
+    shutil.copytree(small_images, copies, copy_function=shutil.copy)  # new mtimes
+    mine = out / sfm.DESCRIPTORS_NAME
+    stamp = mine.stat().st_mtime_ns
+    queries = copy_images(tmp_path / "q", {"q.jpg": f"sacre_coeur/{QUERY}"})
+    loc = ["--reference", str(out / "sfm"), "--reference-images", str(copies), "--queries"]
+    loc += [str(queries), "--output", str(tmp_path / "poses.txt"), "--num", "2"]
+    loc += ["--set", "descriptors.preset=megaloc-168", "descriptors.conf.num_workers=0"]
+    assert localize_cli.main(loc) == 0
+    assert mine.stat().st_mtime_ns == stamp
+    assert (out / "sfm" / sfm.DESCRIPTORS_NAME).is_file()
+    assert sfm_cli.main(argv) == 0
+    assert _skipped(out) == ["descriptors", "pairs", "features", "matching", "mapping"]
 
 
 def test_interrupted_descriptors_restart_with_another_preset(

@@ -82,33 +82,32 @@ def _fits(path: Path, conf: Mapping[str, Any], ident: str | None) -> bool:
 
 def _complete(cache: Cache) -> bool:
     """Every name is in the file, recorded with its image file's current size and mtime."""
-    from ..extract_env import fingerprint
-    from ..extract_io import journal_dir
-    from ..io.h5 import DescriptorFileError, list_names, read_fingerprints
+    from ..extract import pending
 
-    if not cache.path.is_file() or journal_dir(cache.path).exists():
-        return False
-    try:
-        have, recorded = set(list_names(cache.path)), read_fingerprints(cache.path)
-    except DescriptorFileError:
-        return False
-    current = {n: fingerprint(cache.image_dir / n) for n in cache.names}
-    return all(n in have and recorded.get(n, current[n]) == current[n] for n in cache.names)
+    return not pending(cache.path, cache.image_dir, cache.names)
 
 
-def reference_cache(reference: Path, conf: Mapping[str, Any], ident: str | None) -> Path:
-    """megaloc-sfm's descriptor file beside the model if it fits, else one in the model folder."""
+def reference_cache(
+    reference: Path,
+    conf: Mapping[str, Any],
+    ident: str | None,
+    ref_images: Path,
+    db_names: Sequence[str],
+) -> Path:
+    """megaloc-sfm's descriptor file beside the model if it fits and is current, else one in
+    the model folder (megaloc-sfm's file is never written here: it stays in step with its run).
+    """
     beside = reference.parent / REF_DESCRIPTORS
+    own = reference / REF_DESCRIPTORS
     if beside.is_file():
-        if _fits(beside, conf, ident):
+        if not _fits(beside, conf, ident):
+            why = "was made with another preset or other weights"
+        elif not _complete(Cache(beside, Path(ref_images), list(db_names), own=False)):
+            why = "lacks some reference images or describes other versions of them"
+        else:
             return beside
-        logger.info(
-            "%s was made with another preset or other weights: the reference images are "
-            "described into %s instead",
-            beside,
-            reference / REF_DESCRIPTORS,
-        )
-    return reference / REF_DESCRIPTORS
+        logger.info("%s %s: the reference images are described into %s", beside, why, own)
+    return own
 
 
 def describe_both(
@@ -132,7 +131,7 @@ def describe_both(
 
     conf = descriptor_conf(desc)
     ident, _ = weights_identity(weights, model)
-    ref_path = reference_cache(reference, conf, ident)
+    ref_path = reference_cache(reference, conf, ident, ref_images, db_names)
     caches = [
         Cache(ref_path, Path(ref_images), list(db_names), own=ref_path.parent == reference),
         Cache(Path(query_cache), Path(query_dir), list(query_names), own=True),

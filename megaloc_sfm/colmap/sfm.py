@@ -26,7 +26,7 @@ from .checks import writable_folder
 from .retrieval_stages import megaloc_descriptors, megaloc_pairs
 from .runner import RUN_RECORD, OutputExistsError, Runner
 from .sfm_conf import RETRIEVALS, check_conf, default_conf, mapping_settings, pairs_name
-from .state import file_signature, fingerprint
+from .state import STATE_NAME, file_signature, fingerprint
 from .weights_id import recorded_weights, weights_identity
 
 __all__ = [
@@ -54,8 +54,18 @@ WORK_NAME = "mapper-work"
 _SPEED_ONLY = ("num_threads", "device")
 
 
+#: descriptor (megaloc_sfm.extract) settings that change the speed, not the descriptors
+_DESC_SPEED_ONLY = ("batch_size", "num_workers", "device", "fold_every")
+
+
 def _settings(conf: Mapping[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in conf.items() if k not in _SPEED_ONLY}
+
+
+def _desc_settings(desc: Mapping[str, Any]) -> dict[str, Any]:
+    """The descriptor settings that the stage is keyed on (``_DESC_SPEED_ONLY`` left out)."""
+    extract = {k: v for k, v in (desc.get("conf") or {}).items() if k not in _DESC_SPEED_ONLY}
+    return {**desc, "conf": extract}
 
 
 def _images_key(image_dir: Path, names: Sequence[str]) -> list[Any]:
@@ -68,8 +78,9 @@ def scan_images(
     """The images to reconstruct: ``image_list``, else every image under ``images``.
 
     A scan leaves out what lies in ``outputs`` when that folder is inside
-    ``images`` (and this pipeline's own pictures and models wherever it is), so
-    that a run never takes its outputs (``sfm-topdown.png``) for photos.
+    ``images``, in any other megaloc-sfm outputs folder there (one holding a
+    ``stages.json``), and this pipeline's own pictures and models wherever they
+    are, so that a run never takes outputs (``sfm-topdown.png``) for photos.
     """
     from ..io.images import ImageListError, list_images
 
@@ -80,15 +91,28 @@ def scan_images(
     inside = out != root and out.is_relative_to(root)
     own = [out / PLOT_NAME, out / SFM_NAME, out / WORK_NAME]
 
+    runs: dict[str, bool] = {}  # sub-folder -> holds a megaloc-sfm run (its stages.json)
+
+    def in_a_run(name: str) -> bool:
+        parts = name.split("/")[:-1]
+        for i in range(1, len(parts) + 1):
+            sub = "/".join(parts[:i])
+            if sub not in runs:
+                runs[sub] = (images / sub / STATE_NAME).is_file()
+            if runs[sub]:
+                return True
+        return False
+
     def is_output(name: str) -> bool:
         real = Path(os.path.realpath(images / name))
-        return (inside and real.is_relative_to(out)) or any(real.is_relative_to(p) for p in own)
+        mine = (inside and real.is_relative_to(out)) or any(real.is_relative_to(p) for p in own)
+        return mine or in_a_run(name)
 
     left = [n for n in names if is_output(n)]
     if not left:
         return names
     logger.info(
-        "leaving %d file(s) of the outputs folder %s out of the images: %s",
+        "leaving %d file(s) of megaloc-sfm outputs folders (%s, ...) out of the images: %s",
         len(left),
         outputs,
         ", ".join(left[:5]) + (" ..." if len(left) > 5 else ""),
@@ -233,7 +257,7 @@ def _descriptors_stage(
     a download; then the weights the file records are taken as still current).
     """
     recorded = "" if replaced else recorded_weights(desc_path)
-    settings_key = fingerprint({"d": desc})
+    settings_key = fingerprint({"d": _desc_settings(desc)})
     before = run.state.data.get("descriptors", {}).get("info", {}).get("settings_key")
     other_weights = bool(ident and recorded and ident != recorded)
     if other_weights:
@@ -245,7 +269,7 @@ def _descriptors_stage(
         )
 
     def key(w: str | None) -> str:
-        return fingerprint({"d": desc, "w": w or "", "img": img_key})
+        return fingerprint({"d": _desc_settings(desc), "w": w or "", "img": img_key})
 
     def make_descriptors() -> dict[str, Any]:
         # same settings and weights: complete the file (new or changed images, or those an
