@@ -133,6 +133,8 @@ def main(
     except ExtractError as err:
         raise MergeError(str(err)) from None
     output = Path(output)
+    if output.is_symlink():  # update the file the link points to, keep the link
+        output = output.resolve()
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise MergeError("no input file to merge")

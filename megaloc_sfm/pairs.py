@@ -26,6 +26,7 @@ import torch
 from .config import ConfigError, merge_conf
 from .devices import check_device_name, pick_device
 from .errors import UserError
+from .extract_io import journal_dir
 from .io.h5 import list_names, read_attrs, read_descriptors
 from .io.pairs import check_pair_names, read_image_list, write_pairs
 from .retrieval import TopkStats, topk
@@ -274,6 +275,13 @@ def retrieve(
     dfiles = qfiles if db_descriptors is None else _paths(db_descriptors)
     qwhere = ", ".join(map(str, qfiles))
     dwhere = ", ".join(map(str, dfiles))
+    for f in dict.fromkeys([*qfiles, *dfiles]):
+        if journal_dir(f).exists():
+            logger.warning(
+                "%s belongs to an unfinished extraction (%s exists): only its finished "
+                "descriptors are used; rerun the megaloc-extract command to complete it",
+                f, journal_dir(f),
+            )  # fmt: skip
     qpool = sorted({n for f in qfiles for n in list_names(f)})
     dpool = qpool if db_descriptors is None else sorted({n for f in dfiles for n in list_names(f)})
     if query_pool is not None:

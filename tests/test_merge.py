@@ -238,3 +238,8 @@ def test_merge_inputs_may_surround_options(sharded, tmp_path: Path) -> None:
     argv = [str(shard_path(out, 0, 2)), "--output", str(target), str(shard_path(out, 1, 2))]
     assert merge_cli([*argv, "--atol", "1e-4"]) == 0
     assert len(list_names(target)) == len(SOURCES)
+    # a symlinked output: the file it points to is written, the link kept
+    link = tmp_path / "link.h5"
+    link.symlink_to(target)
+    assert merge_cli([argv[0], "--output", str(link), "--overwrite", argv[3]]) == 0
+    assert link.is_symlink() and len(list_names(target)) == len(SOURCES)

@@ -419,3 +419,11 @@ def test_repeated_set_keeps_every_override(scene, capsys):
     out.unlink()
     assert cli([*argv, "--set", "num=2", "--set", "bogus=1"]) == 1
     assert "bogus" in capsys.readouterr().err and not out.exists()
+
+
+def test_a_file_still_being_extracted_is_flagged(scene, caplog):
+    tmp, _, _, h5 = scene
+    (tmp / "feats.h5.partial").mkdir()  # the journal of an interrupted megaloc-extract
+    with caplog.at_level(logging.WARNING, logger="megaloc_sfm.pairs"):
+        stage.main({"num": 2}, h5, tmp / "p.txt")
+    assert "unfinished extraction" in caplog.text and "rerun the megaloc-extract" in caplog.text

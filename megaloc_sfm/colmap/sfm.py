@@ -332,10 +332,15 @@ def _finish(
         summary.update({"registered": 0, "total": len(names)})
     _write_json(summary, outputs / SUMMARY_NAME)
     if rec is None:
+        hint = (
+            "a larger --max-image-size or photos that overlap more"
+            if conf["retrieval"] == "exhaustive"
+            else "--retrieval exhaustive, a larger --num or a larger --max-image-size"
+        )
         raise reconstruction.MappingError(
             f"no model could be built from {len(names)} images ({match_info.get('verified')} "
-            f"verified pairs of {pair_info.get('pairs')} listed); outputs kept in {outputs}. Try "
-            "retrieval: exhaustive, a larger --num or a larger --max-image-size"
+            f"verified pairs of {pair_info.get('pairs')} listed); outputs kept in {outputs}. "
+            f"Try {hint}"
         )
     need = int(conf["min_registered"])
     if summary["registered"] < need:
