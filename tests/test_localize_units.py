@@ -110,7 +110,7 @@ def test_query_list_parsing(tmp_path: Path) -> None:
     with pytest.raises(QueryListError, match="takes"):
         read_query_list(path)
     path.write_text("q.jpg NOT_A_MODEL 640 480 500 320 240\n")
-    with pytest.raises(QueryListError, match=r"queries_with_intrinsics.txt:1"):
+    with pytest.raises(QueryListError, match=r"txt:1: unknown camera model .NOT_A_MODEL"):
         read_query_list(path)
 
 

@@ -132,9 +132,14 @@ def read_query_list(path: Path) -> dict[str, ListedCamera]:
 def _make_camera(
     model: str, width: int, height: int, params: list[float], where: str
 ) -> pycolmap.Camera:
+    known = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
+    if model not in known:
+        raise QueryListError(
+            f"{where}: unknown camera model {model!r}; COLMAP's models are {', '.join(known)}"
+        )
     try:
         return pycolmap.Camera(model=model, width=width, height=height, params=params)
-    except Exception as err:  # unknown model names raise plain exceptions in pycolmap
+    except Exception as err:  # pycolmap raises plain exceptions
         raise QueryListError(f"{where}: cannot make a {model} camera: {err}") from None
 
 
