@@ -18,9 +18,11 @@ no state is refused.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
+import pickle
 import shutil
 import uuid
 from pathlib import Path
@@ -39,6 +41,9 @@ METRICS_FILE = "metrics.jsonl"
 BEST_DIR = "best"
 TB_DIR = "tb"
 RUN_FILES = (MODEL_FILE, STATE_FILE, METRICS_FILE, CONFIG_FILE)
+# what a start writes before its first checkpoint (a kill there leaves only these)
+START_FILES = (CONFIG_FILE, METRICS_FILE, *(f"{n}.tmp" for n in RUN_FILES))
+TB_PREFIX = "events.out.tfevents."
 
 
 class RunFolderError(UserError):
@@ -63,6 +68,8 @@ def check_run_dir(output: Path, resume: bool, overwrite: bool) -> None:
     if output.exists() and not output.is_dir():
         raise RunFolderError(f"output {output} exists and is not a folder")
     if output.is_dir() and any(output.iterdir()) and not overwrite:
+        if is_failed_start(output):
+            return  # taken over by prepare_run_dir
         raise RunFolderError(
             f"output folder {output} is not empty; pass --resume to continue that run or "
             "--overwrite to replace it"
@@ -77,10 +84,66 @@ def prepare_run_dir(output: Path, resume: bool, overwrite: bool) -> bool:
     check_run_dir(output, resume, overwrite)
     if resume:
         return False
+    if not overwrite and output.is_dir() and any(output.iterdir()):
+        logger.warning(
+            "%s holds only the files of a start that stopped before its first checkpoint "
+            "(no %s): starting the run over in it",
+            output,
+            STATE_FILE,
+        )
     created = not output.exists()
     output.mkdir(parents=True, exist_ok=True)
     _remove_run_files(output)
     return created
+
+
+def is_failed_start(output: Path) -> bool:
+    """Whether ``output`` holds only what a fresh start writes before its first checkpoint.
+
+    That is: no ``training_state.pt`` and no ``model.safetensors``, and nothing but
+    ``config.yaml``, ``metrics.jsonl``, ``.tmp`` files of a save, ``tb/`` (TensorBoard
+    event files only) and ``best/`` (its model file only). A folder holding anything else
+    is never taken over.
+    """
+    if (output / STATE_FILE).exists() or (output / MODEL_FILE).exists():
+        return False
+    for entry in output.iterdir():
+        if entry.is_symlink():
+            return False
+        if entry.name in START_FILES and entry.is_file():
+            continue
+        if entry.name == TB_DIR and entry.is_dir():
+            allowed = lambda p: p.name.startswith(TB_PREFIX)  # noqa: E731
+        elif entry.name == BEST_DIR and entry.is_dir():
+            allowed = lambda p: p.name in (MODEL_FILE, f"{MODEL_FILE}.tmp")  # noqa: E731
+        else:
+            return False
+        if not all(p.is_file() and not p.is_symlink() and allowed(p) for p in entry.iterdir()):
+            return False
+    return True
+
+
+def _write_error(path: Path, err: BaseException, run: Path, need: int = 0) -> RunFolderError:
+    """A one-line error for a file of the run folder ``run`` that could not be written."""
+    text = str(err).lower()
+    full = isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT)
+    if full or any(s in text for s in ("no space left", "storagefull", "os error 28")):
+        why = "no space left on the device"
+    else:
+        why = " ".join(str(err).split()) or type(err).__name__
+        if len(why) > 160:
+            why = why[:157] + "..."
+        try:
+            free = shutil.disk_usage(path.parent).free
+        except OSError:
+            free = None
+        if free is not None and need and free < need:
+            why = f"no space left on the device ({free / 2**20:.0f} MiB free) ({why})"
+    if (run / STATE_FILE).is_file():
+        then = "the checkpoint saved before is kept: free some space and rerun with --resume"
+    else:
+        then = "free some space and run the command again"
+    return RunFolderError(f"cannot write {path}: {why}; {then}")
 
 
 def _remove_run_files(output: Path) -> None:
@@ -109,15 +172,30 @@ def _state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().float().contiguous().cpu() for k, v in model.state_dict().items()}
 
 
-def save_model(model: torch.nn.Module, path: Path, metadata: dict[str, Any] | None = None) -> Path:
+def save_model(
+    model: torch.nn.Module,
+    path: Path,
+    metadata: dict[str, Any] | None = None,
+    run: Path | None = None,
+) -> Path:
     """The full state dict as .safetensors (float32, the model's published names), written
-    atomically; ``metadata`` values are stored as text in the file's header."""
+    atomically; ``metadata`` values are stored as text in the file's header.
+
+    A failed write (a full disk) removes the partial ``.tmp`` file, leaves ``path`` as it
+    was and raises RunFolderError; ``run`` is the run folder ``path`` belongs to."""
+    from safetensors import SafetensorError
     from safetensors.torch import save_file
 
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     meta = {str(k): str(v) for k, v in (metadata or {}).items()}
-    save_file(_state_dict(model), str(tmp), metadata=meta)
+    tensors = _state_dict(model)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_file(tensors, str(tmp), metadata=meta)
+    except (OSError, SafetensorError, RuntimeError) as err:
+        tmp.unlink(missing_ok=True)
+        need = sum(t.numel() * t.element_size() for t in tensors.values())
+        raise _write_error(path, err, run or path.parent, need) from None
     os.replace(tmp, path)
     return path
 
@@ -138,8 +216,17 @@ def save_checkpoint(output: Path, model: torch.nn.Module, state: dict[str, Any])
     save_id = uuid.uuid4().hex
     state = {**state, "save_id": save_id}
     state_tmp = output / f"{STATE_FILE}.tmp"
-    torch.save(state, state_tmp)
-    save_model(model, output / MODEL_FILE, {"step": state["step"], "save_id": save_id})
+    try:
+        torch.save(state, state_tmp)
+    except (OSError, RuntimeError, pickle.PicklingError) as err:
+        state_tmp.unlink(missing_ok=True)
+        raise _write_error(output / STATE_FILE, err, output) from None
+    try:
+        meta = {"step": state["step"], "save_id": save_id}
+        save_model(model, output / MODEL_FILE, meta, output)
+    except RunFolderError:
+        state_tmp.unlink(missing_ok=True)  # the old pair stays as it was
+        raise
     os.replace(state_tmp, output / STATE_FILE)
 
 
@@ -199,7 +286,7 @@ def load_checkpoint(output: Path) -> dict[str, Any]:
 
 def save_best(model: torch.nn.Module, output: Path, best: dict[str, Any]) -> Path:
     """``best/model.safetensors``, its step, metric and value in its metadata."""
-    return save_model(model, output / BEST_DIR / MODEL_FILE, best)
+    return save_model(model, output / BEST_DIR / MODEL_FILE, best, output)
 
 
 def read_best(output: Path) -> dict[str, Any] | None:
@@ -212,8 +299,11 @@ def read_best(output: Path) -> dict[str, Any] | None:
 
 
 def log_metrics(output: Path, record: dict[str, Any]) -> None:
-    with (output / METRICS_FILE).open("a") as f:
-        f.write(json.dumps(record) + "\n")
+    try:
+        with (output / METRICS_FILE).open("a") as f:
+            f.write(json.dumps(record) + "\n")
+    except OSError as err:
+        raise _write_error(output / METRICS_FILE, err, output) from None
 
 
 def truncate_metrics(output: Path, step: int) -> int:

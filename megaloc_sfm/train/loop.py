@@ -32,6 +32,7 @@ from . import distributed as dist
 from .datasets.base import DatasetError
 from .losses import MultiSimilarity, make_labels
 from .options import (  # noqa: F401 - re-exported: the stage's options live in options.py
+    absolute_paths,
     check_batch_shape,
     coerce_numbers,
     default_conf,
@@ -39,6 +40,7 @@ from .options import (  # noqa: F401 - re-exported: the stage's options live in 
     lr_factor,
     normalise,
 )
+from .resume import check_world_size
 
 logger = logging.getLogger(__name__)
 
@@ -143,6 +145,7 @@ def main(
             )
             dist.teardown()
             return output
+        check_world_size(state, info.world_size, output)
     warm = effective_warmup(tc)
     if warm != tc["warmup"]:
         logger.warning(
@@ -171,6 +174,7 @@ def main(
         if info.is_main:
             if not resume:
                 conf["weights"] = str(winfo.path)  # the record of where the run started
+                absolute_paths(conf)  # --resume works from any working directory
             if not resume or changes:
                 save_yaml(conf, output / ckpt.CONFIG_FILE)
             if resume:
@@ -346,6 +350,7 @@ class _Run:
             "scheduler": self.sched.state_dict(),
             "best": best,
             "trained": self.trained,
+            "world_size": self.info.world_size,
         }
         ckpt.save_checkpoint(self.output, self.model, state)
         self.saved = step

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError, merge_conf
@@ -240,3 +241,26 @@ def lr_factor(step: int, conf: dict[str, Any]) -> float:
     if conf["schedule"] == "cosine":
         return low + (1.0 - low) * 0.5 * (1.0 + math.cos(math.pi * progress))
     raise ConfigError(f"train.schedule must be one of {', '.join(SCHEDULES)}: {conf['schedule']}")
+
+
+PATH_KEYS = ("root", "reconstructions", "descriptors")  # the path options of dataset entries
+
+
+def _absolute(value: Any) -> Any:
+    if isinstance(value, str | Path) and str(value):
+        return str(Path(value).expanduser().resolve())
+    if isinstance(value, list | tuple):
+        return [_absolute(v) for v in value]
+    return value
+
+
+def absolute_paths(conf: dict[str, Any]) -> dict[str, Any]:
+    """Make the path options of ``conf`` (``datasets[*]`` root, reconstructions,
+    descriptors; ``val.root``) absolute against the working directory, in place."""
+    for spec in conf["datasets"]:
+        for key in PATH_KEYS:
+            if isinstance(spec, dict) and spec.get(key) is not None:
+                spec[key] = _absolute(spec[key])
+    if conf["val"].get("root") is not None:
+        conf["val"]["root"] = _absolute(conf["val"]["root"])
+    return conf

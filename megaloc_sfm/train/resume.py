@@ -132,3 +132,20 @@ def resume_conf(output: Path, user: dict[str, Any]) -> tuple[dict[str, Any], dic
         logger.info("resuming with %s = %s (the run had %s)", key, value, lookup(saved, key))
         _assign(saved, key, value)
     return saved, changes
+
+
+def check_world_size(state: dict[str, Any], world_size: int, output: Path) -> None:
+    """Refuse resuming with another number of processes (it changes the images drawn)."""
+    saved = state.get("world_size")
+    if saved is None:
+        logger.warning(
+            "%s records no world size (an older version wrote it): cannot check that the run "
+            "resumes with the %d process(es) it was trained with",
+            output / ckpt.STATE_FILE,
+            world_size,
+        )
+    elif saved != world_size:
+        raise ckpt.RunFolderError(
+            f"the run in {output} was trained with {saved} process(es) (world size) and this "
+            f"resume has {world_size}: resume it with {saved} process(es), or start a new run"
+        )
