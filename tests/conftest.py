@@ -10,6 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data"
@@ -79,3 +80,32 @@ def write_h5(path: Path, descs: dict[str, np.ndarray], half: bool = False) -> Pa
 def unit(n: int, dim: int = 32, seed: int = 0) -> np.ndarray:
     x = np.random.default_rng(seed).standard_normal((n, dim)).astype(np.float32)
     return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def tiny_model(value: float) -> torch.nn.Module:
+    """A 3 -> 2 linear layer with every value ``value`` (checkpoint tests)."""
+    model = torch.nn.Linear(3, 2)
+    with torch.no_grad():
+        model.weight.fill_(value)
+        model.bias.fill_(value)
+    return model
+
+
+def tiny_state(step: int) -> dict:
+    """A training state of iteration ``step`` for checkpoint tests."""
+    return {"step": step, "optimizer": {"at": step}, "scheduler": {}, "best": None}
+
+
+def train_cli_args(folders: Path, out: Path) -> list[str]:
+    """megaloc-train on a folders dataset with a weights path that does not exist: every
+    check must fire before the model loads."""
+    return [
+        "--dataset",
+        f"folders:{folders}",
+        "--output",
+        str(out),
+        "--weights",
+        str(out.parent / "missing.safetensors"),
+        "--device",
+        "cpu",
+    ]

@@ -8,22 +8,10 @@ import os
 from pathlib import Path
 
 import pytest
-import torch
+from conftest import tiny_model, tiny_state
 from safetensors.torch import load_file
 
 from megaloc_sfm.train import checkpoint as ckpt
-
-
-def _model(value: float) -> torch.nn.Module:
-    model = torch.nn.Linear(3, 2)
-    with torch.no_grad():
-        model.weight.fill_(value)
-        model.bias.fill_(value)
-    return model
-
-
-def _state(step: int) -> dict:
-    return {"step": step, "optimizer": {"at": step}, "scheduler": {}, "best": None}
 
 
 def _weight(output: Path) -> float:
@@ -31,7 +19,7 @@ def _weight(output: Path) -> float:
 
 
 def test_pair_saved_and_loaded(tmp_path):
-    ckpt.save_checkpoint(tmp_path, _model(1.0), _state(5))
+    ckpt.save_checkpoint(tmp_path, tiny_model(1.0), tiny_state(5))
     state = ckpt.load_checkpoint(tmp_path)
     assert state["step"] == 5 and _weight(tmp_path) == 1.0
     assert ckpt.model_metadata(tmp_path / ckpt.MODEL_FILE)["step"] == "5"
@@ -51,11 +39,11 @@ def _kill_at_rename(monkeypatch, name: str) -> None:
 
 
 def test_kill_between_the_two_renames_is_finished_on_resume(tmp_path, monkeypatch):
-    ckpt.save_checkpoint(tmp_path, _model(1.0), _state(5))
+    ckpt.save_checkpoint(tmp_path, tiny_model(1.0), tiny_state(5))
     with monkeypatch.context() as m:
         _kill_at_rename(m, ckpt.STATE_FILE)
         with pytest.raises(KeyboardInterrupt):
-            ckpt.save_checkpoint(tmp_path, _model(2.0), _state(10))
+            ckpt.save_checkpoint(tmp_path, tiny_model(2.0), tiny_state(10))
     assert _weight(tmp_path) == 2.0  # the new weights are in place, the old state too
     assert ckpt.read_state(tmp_path)["step"] == 5
     state = ckpt.load_checkpoint(tmp_path)
@@ -71,7 +59,7 @@ def test_first_save_killed_between_the_renames_can_be_resumed(tmp_path, monkeypa
     with monkeypatch.context() as m:
         _kill_at_rename(m, ckpt.STATE_FILE)
         with pytest.raises(KeyboardInterrupt):
-            ckpt.save_checkpoint(tmp_path, _model(2.0), _state(1))
+            ckpt.save_checkpoint(tmp_path, tiny_model(2.0), tiny_state(1))
     (tmp_path / ckpt.CONFIG_FILE).write_text("seed: 0\n")
     assert not (tmp_path / ckpt.STATE_FILE).exists()
     ckpt.check_run_dir(tmp_path, resume=True, overwrite=False)
@@ -80,11 +68,11 @@ def test_first_save_killed_between_the_renames_can_be_resumed(tmp_path, monkeypa
 
 
 def test_kill_before_the_model_rename_keeps_the_old_pair(tmp_path, monkeypatch):
-    ckpt.save_checkpoint(tmp_path, _model(1.0), _state(5))
+    ckpt.save_checkpoint(tmp_path, tiny_model(1.0), tiny_state(5))
     with monkeypatch.context() as m:
         _kill_at_rename(m, ckpt.MODEL_FILE)
         with pytest.raises(KeyboardInterrupt):
-            ckpt.save_checkpoint(tmp_path, _model(2.0), _state(10))
+            ckpt.save_checkpoint(tmp_path, tiny_model(2.0), tiny_state(10))
     assert (tmp_path / f"{ckpt.STATE_FILE}.tmp").is_file()
     state = ckpt.load_checkpoint(tmp_path)
     assert state["step"] == 5 and _weight(tmp_path) == 1.0
@@ -92,10 +80,10 @@ def test_kill_before_the_model_rename_keeps_the_old_pair(tmp_path, monkeypatch):
 
 
 def test_weights_of_another_save_are_refused(tmp_path):
-    ckpt.save_checkpoint(tmp_path, _model(1.0), _state(5))
+    ckpt.save_checkpoint(tmp_path, tiny_model(1.0), tiny_state(5))
     other = tmp_path / "other"
     other.mkdir()
-    ckpt.save_checkpoint(other, _model(2.0), _state(10))
+    ckpt.save_checkpoint(other, tiny_model(2.0), tiny_state(10))
     os.replace(other / ckpt.MODEL_FILE, tmp_path / ckpt.MODEL_FILE)
     with pytest.raises(ckpt.RunFolderError) as caught:
         ckpt.load_checkpoint(tmp_path)
@@ -105,7 +93,7 @@ def test_weights_of_another_save_are_refused(tmp_path):
 
 
 def test_damaged_state_is_one_line(tmp_path):
-    ckpt.save_checkpoint(tmp_path, _model(1.0), _state(5))
+    ckpt.save_checkpoint(tmp_path, tiny_model(1.0), tiny_state(5))
     (tmp_path / ckpt.STATE_FILE).write_bytes(b"\x00garbage")
     with pytest.raises(ckpt.RunFolderError, match="the checkpoint is damaged"):
         ckpt.load_checkpoint(tmp_path)
@@ -125,7 +113,7 @@ def test_metrics_cut_back_to_the_resumed_step(tmp_path):
 def test_best_record_is_read_from_the_best_weights(tmp_path):
     assert ckpt.read_best(tmp_path) is None
     best = {"step": 12, "value": 61.5, "metric": "R@5"}
-    ckpt.save_best(_model(3.0), tmp_path, best)
+    ckpt.save_best(tiny_model(3.0), tmp_path, best)
     assert ckpt.read_best(tmp_path) == best
     assert float(load_file(str(tmp_path / "best" / ckpt.MODEL_FILE))["weight"][0, 0]) == 3.0
 
@@ -136,7 +124,7 @@ def test_failed_start_removed_only_without_a_checkpoint(tmp_path):
     assert created
     (out / ckpt.CONFIG_FILE).write_text("seed: 0\n")
     ckpt.log_metrics(out, {"step": 1, "loss": 1.0})
-    ckpt.save_best(_model(1.0), out, {"step": 1, "value": 1.0, "metric": "R@1"})
+    ckpt.save_best(tiny_model(1.0), out, {"step": 1, "value": 1.0, "metric": "R@1"})
     assert ckpt.remove_failed_start(out, created)
     assert not out.exists()  # the corrected command can use the folder again
     # a folder that held a user's file before: only the run's files go
@@ -148,6 +136,6 @@ def test_failed_start_removed_only_without_a_checkpoint(tmp_path):
     assert [p.name for p in out.iterdir()] == ["notes.txt"]
     # a run that saved a checkpoint keeps everything
     (out / ckpt.CONFIG_FILE).write_text("seed: 0\n")
-    ckpt.save_checkpoint(out, _model(1.0), _state(3))
+    ckpt.save_checkpoint(out, tiny_model(1.0), tiny_state(3))
     assert not ckpt.remove_failed_start(out, False)
     assert {ckpt.CONFIG_FILE, ckpt.MODEL_FILE, ckpt.STATE_FILE} <= {p.name for p in out.iterdir()}

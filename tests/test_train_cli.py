@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from conftest import train_cli_args
 
 from megaloc_sfm.train import toydata
 
@@ -16,20 +17,6 @@ from megaloc_sfm.train import toydata
 def folders(tmp_path_factory, data_dir: Path) -> Path:
     photos = toydata.load_photos(sorted((data_dir / "lund" / "images").glob("*.jpg"))[:3])
     return toydata.make_folders(tmp_path_factory.mktemp("cli") / "folders", photos)
-
-
-def _base(folders: Path, out: Path) -> list[str]:
-    # a weights path that does not exist: every check below must fire before the model loads
-    return [
-        "--dataset",
-        f"folders:{folders}",
-        "--output",
-        str(out),
-        "--weights",
-        str(out.parent / "missing.safetensors"),
-        "--device",
-        "cpu",
-    ]
 
 
 @pytest.mark.parametrize(
@@ -45,7 +32,7 @@ def test_train_refuses_batches_that_train_nothing(tmp_path, folders, capsys, ext
     from megaloc_sfm.cli.train import main
 
     out = tmp_path / "run"
-    assert main(_base(folders, out) + extra) == 1
+    assert main(train_cli_args(folders, out) + extra) == 1
     err = capsys.readouterr().err
     assert named in err and why in err, err
     assert err.count("\n") == 1  # one line, no traceback
@@ -56,19 +43,19 @@ def test_train_unknown_keys_name_their_source(tmp_path, folders, capsys):
     from megaloc_sfm.cli.train import main
 
     out = tmp_path / "run"
-    assert main([*_base(folders, out), "train.foo=1"]) == 1
+    assert main([*train_cli_args(folders, out), "train.foo=1"]) == 1
     err = capsys.readouterr().err
     assert "unknown option 'train.foo' (from the command line)" in err, err
     assert "conf." not in err and "known options here:" in err and "places_per_batch" in err
 
     cfg = tmp_path / "my.yaml"
     cfg.write_text(yaml.safe_dump({"train": {"iterations": 2, "lerning_rate": 1e-4}}))
-    assert main([*_base(folders, out), "--config", str(cfg)]) == 1
+    assert main([*train_cli_args(folders, out), "--config", str(cfg)]) == 1
     err = capsys.readouterr().err
     assert f"unknown option 'train.lerning_rate' in {cfg}" in err, err
     assert "conf." not in err
     cfg.write_text(yaml.safe_dump({"trian": {"iterations": 2}}))
-    assert main([*_base(folders, out), "--config", str(cfg)]) == 1
+    assert main([*train_cli_args(folders, out), "--config", str(cfg)]) == 1
     assert f"unknown option 'trian' in {cfg}" in capsys.readouterr().err
     assert not out.exists()
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from conftest import train_cli_args
 
 from megaloc_sfm.config import ConfigError
 from megaloc_sfm.train import toydata
@@ -34,19 +35,7 @@ def val_set(tmp_path_factory, data_dir: Path) -> Path:
 
 
 def _base(folders: Path, out: Path) -> list[str]:
-    # a weights path that does not exist: every check below must fire before the model loads
-    return [
-        "--dataset",
-        f"folders:{folders}",
-        "--output",
-        str(out),
-        "--weights",
-        str(out.parent / "missing.safetensors"),
-        "--device",
-        "cpu",
-        "--places-per-batch",
-        "2",
-    ]
+    return [*train_cli_args(folders, out), "--places-per-batch", "2"]
 
 
 BAD = [

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from conftest import tiny_model, tiny_state
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
@@ -17,18 +18,6 @@ from megaloc_sfm.train import checkpoint as ckpt
 from megaloc_sfm.train import toydata
 
 FULL = 'Error while serializing: IoError(Os { code: 28, kind: StorageFull, message: "No space" })'
-
-
-def _model(value: float) -> torch.nn.Module:
-    model = torch.nn.Linear(3, 2)
-    with torch.no_grad():
-        model.weight.fill_(value)
-        model.bias.fill_(value)
-    return model
-
-
-def _state(step: int) -> dict:
-    return {"step": step, "optimizer": {"at": step}, "scheduler": {}, "best": None}
 
 
 def _weight(path: Path) -> float:
@@ -91,17 +80,17 @@ def _check_one_line_and_kept(err: ckpt.RunFolderError, run: Path, name: str) -> 
 
 
 def test_model_write_failure_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
-    ckpt.save_checkpoint(tmp_path, _model(1.0), _state(1))
+    ckpt.save_checkpoint(tmp_path, tiny_model(1.0), tiny_state(1))
     with monkeypatch.context() as m:
         _fail_safetensors(m)
         with pytest.raises(ckpt.RunFolderError) as info:
-            ckpt.save_checkpoint(tmp_path, _model(2.0), _state(2))
+            ckpt.save_checkpoint(tmp_path, tiny_model(2.0), tiny_state(2))
     _check_one_line_and_kept(info.value, tmp_path, ckpt.MODEL_FILE)
     assert "--resume" in str(info.value)
 
 
 def test_state_write_failure_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
-    ckpt.save_checkpoint(tmp_path, _model(1.0), _state(1))
+    ckpt.save_checkpoint(tmp_path, tiny_model(1.0), tiny_state(1))
 
     def torch_save(obj, f, *args, **kwargs):
         Path(f).write_bytes(b"partial")
@@ -110,7 +99,7 @@ def test_state_write_failure_keeps_the_previous_checkpoint(tmp_path, monkeypatch
     with monkeypatch.context() as m:
         m.setattr(ckpt.torch, "save", torch_save)
         with pytest.raises(ckpt.RunFolderError) as info:
-            ckpt.save_checkpoint(tmp_path, _model(2.0), _state(2))
+            ckpt.save_checkpoint(tmp_path, tiny_model(2.0), tiny_state(2))
     text = str(info.value)
     assert "\n" not in text and f"cannot write {tmp_path / ckpt.STATE_FILE}" in text, text
     assert "unexpected pos" in text
@@ -119,12 +108,12 @@ def test_state_write_failure_keeps_the_previous_checkpoint(tmp_path, monkeypatch
 
 
 def test_best_write_failure_keeps_the_previous_best(tmp_path, monkeypatch):
-    ckpt.save_checkpoint(tmp_path, _model(1.0), _state(1))
-    ckpt.save_best(_model(1.0), tmp_path, {"step": 1, "value": 50.0, "metric": "R@1"})
+    ckpt.save_checkpoint(tmp_path, tiny_model(1.0), tiny_state(1))
+    ckpt.save_best(tiny_model(1.0), tmp_path, {"step": 1, "value": 50.0, "metric": "R@1"})
     with monkeypatch.context() as m:
         _fail_safetensors(m)
         with pytest.raises(ckpt.RunFolderError) as info:
-            ckpt.save_best(_model(2.0), tmp_path, {"step": 2, "value": 60.0, "metric": "R@1"})
+            ckpt.save_best(tiny_model(2.0), tmp_path, {"step": 2, "value": 60.0, "metric": "R@1"})
     best = tmp_path / ckpt.BEST_DIR / ckpt.MODEL_FILE
     _check_one_line_and_kept(info.value, tmp_path, f"{ckpt.BEST_DIR}/{ckpt.MODEL_FILE}")
     assert _weight(best) == 1.0 and ckpt.read_best(tmp_path)["step"] == 1
