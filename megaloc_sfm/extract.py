@@ -178,7 +178,8 @@ def run(
         precheck(out, cheap)
         if world > 1:
             precheck(output, cheap)
-        if model is None and not pending(out, image_dir, names, output if world > 1 else None):
+        merged = output if world > 1 else None
+        if model is None and not pending(out, image_dir, names, merged, current):
             return _nothing_to_do(conf, out if out.is_file() else output, names, weights)
     if model is None:
         from .weights import load_megaloc
@@ -246,12 +247,14 @@ def pending(
     image_dir: str | Path,
     names: Sequence[str],
     merged: str | Path | None = None,
+    current: Mapping[str, tuple[int, int]] | None = None,
 ) -> list[str]:
     """The ``names`` that a run into ``output`` would extract: missing, or changed since.
 
     Read without the model or a lock (files written meanwhile are not seen); a journal
     left by an interrupted run, or a file that cannot be read, gives every name. With
     ``merged`` (a torchrun rank's earlier merged file), its names count as done too.
+    ``current``: the images' fingerprints when the caller has them (else read here).
     """
     output, image_dir = Path(output), Path(image_dir)
     files = [f for f in (Path(merged) if merged else None, output) if f is not None and f.is_file()]
@@ -265,7 +268,8 @@ def pending(
             recorded.update(read_fingerprints(f))
     except DescriptorFileError:
         return list(names)  # the writer reports it
-    current = {n: fingerprint(image_dir / n) for n in names}
+    if current is None:
+        current = {n: fingerprint(image_dir / n) for n in names}
     return _plan(names, done, recorded, current)[2]
 
 

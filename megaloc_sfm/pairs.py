@@ -11,7 +11,6 @@ duplicate of a pair is dropped; ``sequential`` adds temporal neighbours.
 
 from __future__ import annotations
 
-import copy
 import inspect
 import logging
 import os
@@ -23,97 +22,30 @@ from typing import Any
 import numpy as np
 import torch
 
-from .config import ConfigError, merge_conf
-from .devices import check_device_name, pick_device
-from .errors import UserError
+from .config import ConfigError
+from .devices import pick_device
 from .extract_io import journal_dir
 from .io.h5 import list_names, read_attrs, read_descriptors
 from .io.pairs import check_pair_names, read_image_list, write_pairs
+from .pairs_conf import PairsError, confs, default_conf, get_conf, output_name
 from .retrieval import TopkStats, topk
 
+__all__ = [
+    "ConfigError",
+    "PairsError",
+    "Retrieval",
+    "build_pairs",
+    "confs",
+    "default_conf",
+    "get_conf",
+    "main",
+    "output_name",
+    "retrieve",
+    "sequential_pairs",
+    "unique_pairs",
+]
+
 logger = logging.getLogger(__name__)
-
-default_conf: dict[str, Any] = {
-    "output": "pairs-megaloc",
-    "num": 20,
-    "min_score": None,
-    "unique": None,  # None: when queries and database are the same set
-    "sequential": 0,
-    "index": "torch",  # torch | faiss
-    "faiss_factory": "Flat",  # faiss.index_factory string, e.g. "IVF1024,Flat", "IVF1024,PQ64"
-    "nprobe": 32,
-    "precision": "fp32",  # fp32 | bf16 (torch index)
-    "memory_budget_mb": 512,
-    "device": "auto",
-}
-confs: dict[str, dict[str, Any]] = {
-    "megaloc-top20": merge_conf(default_conf, {"num": 20}),
-    "megaloc-top50": merge_conf(default_conf, {"num": 50}),
-    "megaloc-top10-seq5": merge_conf(default_conf, {"num": 10, "sequential": 5}),
-}
-
-
-class PairsError(UserError, ValueError):
-    """A query/database selection or setting that cannot give pairs."""
-
-
-def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """A preset by name, or a dict merged strictly onto ``default_conf``."""
-    if conf is None:
-        return copy.deepcopy(default_conf)
-    if isinstance(conf, str):
-        if conf not in confs:
-            raise ConfigError(f"unknown pairs preset '{conf}'; known: {', '.join(confs)}")
-        return copy.deepcopy(confs[conf])
-    out = merge_conf(default_conf, conf)
-    if out["index"] not in ("torch", "faiss"):
-        raise ConfigError(f"conf.index must be 'torch' or 'faiss', not {out['index']!r}")
-    if out["precision"] not in ("fp32", "bf16"):
-        raise ConfigError(f"conf.precision must be 'fp32' or 'bf16', not {out['precision']!r}")
-    check_device_name(out["device"])
-    for key, low in (("num", 0), ("sequential", 0), ("nprobe", 1)):
-        out[key] = _integer(out[key], key, low)
-    out["memory_budget_mb"] = _number(out["memory_budget_mb"], "memory_budget_mb", positive=True)
-    if out["min_score"] is not None:
-        out["min_score"] = _number(out["min_score"], "min_score")
-    if out["unique"] not in (None, True, False):
-        raise ConfigError(f"conf.unique must be true, false or null, not {out['unique']!r}")
-    if int(out["num"]) == 0 and int(out["sequential"]) == 0:
-        raise ConfigError("nothing to do: conf.num and conf.sequential are both 0")
-    return out
-
-
-def _integer(value: Any, key: str, low: int) -> int:
-    """``value`` as an int >= ``low`` (``2.0`` is 2; ``2.5``, ``"abc"`` are refused)."""
-    try:
-        number = float(value)
-        ok = not isinstance(value, bool) and number.is_integer() and number >= low
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ConfigError(f"conf.{key} must be an integer >= {low}, not {value!r}")
-    return int(number)
-
-
-def _number(value: Any, key: str, positive: bool = False) -> float:
-    """``value`` as a finite float (> 0 with ``positive``)."""
-    try:
-        number = float(value)
-        ok = not isinstance(value, bool) and np.isfinite(number) and (number > 0 or not positive)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        kind = "a finite number > 0" if positive else "a finite number"
-        raise ConfigError(f"conf.{key} must be {kind}, not {value!r}")
-    return number
-
-
-def output_name(conf: Mapping[str, Any]) -> str:
-    """The pairs file name, e.g. ``pairs-megaloc-top20.txt`` (``-seq5`` with sequential)."""
-    name = f"{conf['output']}-top{int(conf['num'])}"
-    if int(conf["sequential"]):
-        name += f"-seq{int(conf['sequential'])}"
-    return name + ".txt"
 
 
 def _select(

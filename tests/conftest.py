@@ -109,3 +109,11 @@ def train_cli_args(folders: Path, out: Path) -> list[str]:
         "--device",
         "cpu",
     ]
+
+
+@pytest.fixture
+def scene(tmp_path: Path):
+    """12 unit 32-d descriptors of two sequences in hloc's layout: ``(tmp, names, x, h5)``."""
+    names = [f"seq{s}/frame{i:03d}.jpg" for s in (1, 2) for i in range(6)]
+    x = unit(len(names))
+    return tmp_path, names, x, write_h5(tmp_path / "feats.h5", dict(zip(names, x, strict=True)))

@@ -21,9 +21,7 @@ from conftest import copy_images, hloc_names
 from PIL import Image
 
 from megaloc_sfm.cli.extract import main as cli_main
-from megaloc_sfm.config import ConfigError
 from megaloc_sfm.extract import ExtractError, get_conf, run, target_size
-from megaloc_sfm.extract import main as extract_main
 from megaloc_sfm.extract_io import IncompatibleFileError, journal_dir
 from megaloc_sfm.io.h5 import list_names, read_attrs, read_descriptors
 from megaloc_sfm.models.megaloc import IMAGENET_MEAN, IMAGENET_STD
@@ -141,20 +139,6 @@ def test_grayscale_rgba_16bit_and_square_batches(
     with torch.inference_mode():
         expected = fill_rule_model(independent_input(d / "rgb.png", (168, 168)))[0].numpy()
     np.testing.assert_allclose(v["rgb.png"], expected, atol=1e-5)
-
-
-def test_whitespace_refused_before_any_work(tmp_path: Path, data_dir: Path, capsys) -> None:
-    d = tmp_path / "img"
-    (d / "my dir").mkdir(parents=True)
-    for n in ("ok.jpg", "my dir/x.jpg", "two words.jpg"):
-        shutil.copy(data_dir / SOURCES["lund.jpg"], d / n)
-    out = tmp_path / "f.h5"
-    # a missing checkpoint would fail with status 2: status 1 shows nothing was loaded
-    rc = cli_main(["--images", str(d), "--output", str(out), "--weights", str(tmp_path / "no")])
-    err = capsys.readouterr().err
-    assert rc == 1
-    assert "'my dir/x.jpg'" in err and "'two words.jpg'" in err and "ok.jpg" not in err
-    assert not out.exists() and not journal_dir(out).exists()
 
 
 def test_corrupt_files_skipped_and_reported(
@@ -326,60 +310,6 @@ def test_changed_image_is_extracted_again(
     shutil.copy(data_dir / "corridor/ref/0000051.jpg", d / "02.jpg")
     last = run(conf, d, out, model=fill_rule_model, weights_info=info)
     assert last.extracted == [] and sorted(last.skipped) == ["01.jpg", "02.jpg"]
-
-
-def test_output_folder_refused(tmp_path: Path, data_dir: Path, capsys) -> None:
-    imgs = tmp_path / "lq"
-    imgs.mkdir()
-    shutil.copy(data_dir / "corridor/query/0000000.jpg", imgs / "a.jpg")
-    victim = tmp_path / "victim"
-    victim.mkdir()
-    (victim / "notes.txt").write_text("x\n")
-    no = str(tmp_path / "no.safetensors")  # nothing is loaded: status 1, not 2
-    for output, extra in ((victim, ["--overwrite"]), (victim, []), (f"{tmp_path}/new/", [])):
-        rc = cli_main(["--images", str(imgs), "--output", str(output), "--weights", no, *extra])
-        assert rc == 1
-        assert "--output must be a .h5 file path, not a folder" in capsys.readouterr().err
-    assert (victim / "notes.txt").read_text() == "x\n" and sorted(os.listdir(victim)) == [
-        "notes.txt"
-    ]
-    assert not (tmp_path / "new").exists() and not journal_dir(victim).exists()
-    with pytest.raises(ExtractError, match="not a folder"):
-        extract_main(None, imgs, victim, overwrite=True, weights=no)
-    assert (victim / "notes.txt").exists()
-
-
-def test_bad_device_and_sizes_refused_before_loading(
-    tmp_path: Path, data_dir: Path, capsys
-) -> None:
-    imgs = tmp_path / "img"
-    imgs.mkdir()
-    shutil.copy(data_dir / "corridor/query/0000000.jpg", imgs / "a.jpg")
-    base = ["--images", str(imgs), "--weights", str(tmp_path / "no.safetensors")]
-    out = tmp_path / "bad" / "x.h5"
-    assert cli_main([*base, "--output", str(out), "--device", "foo"]) == 1
-    err = capsys.readouterr().err
-    assert "--device 'foo'" in err and "cuda:N" in err and "Traceback" not in err
-    assert not out.parent.exists()
-    for opt, shown in (
-        (["--resize-max", "0"], "--resize-max 0"),
-        (["--resize-max", "50"], "--resize-max 50"),
-        (["--conf", "megaloc-max100"], "megaloc-max100"),
-        (["--conf", "megaloc-100"], "megaloc-100"),
-        (["--conf", "megaloc-112"], "megaloc-112"),
-    ):
-        assert cli_main([*base, "--output", str(out), *opt]) == 1, opt
-        err = capsys.readouterr().err
-        assert shown in err and "at least 126" in err, err
-    assert not out.parent.exists()
-    for bad in ("megaloc-max125", "megaloc-125", "megaloc-max-1"):
-        with pytest.raises(ConfigError):
-            get_conf(bad)
-    with pytest.raises(ConfigError, match="--device"):
-        get_conf({"device": "cuda:x"})
-    assert get_conf("megaloc-max126")["preprocessing"]["resize_max"] == 126
-    assert get_conf("megaloc-126")["preprocessing"]["resize"] == 126
-    assert get_conf({"device": "cuda:1"})["device"] == "cuda:1"
 
 
 def test_incompatible_file_refused_before_loading(

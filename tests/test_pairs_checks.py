@@ -1,0 +1,127 @@
+"""megaloc-pairs refusals: bad settings, files and selections get one line, nothing written."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+
+import pytest
+from conftest import unit, write_h5
+
+from megaloc_sfm import pairs as stage
+from megaloc_sfm.cli.pairs import main as cli
+from megaloc_sfm.io.pairs import PairsFileError, write_pairs
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--query-prefix", "nothere/"], "starts with 'nothere/'"),
+        (["--db-list", "MISSING"], "image list not found"),
+        (["--min-score", "2"], "no pair found"),
+    ],
+)
+def test_errors_are_one_line_user_errors(scene, capsys, extra, message):
+    tmp, _, _, h5 = scene
+    assert (
+        cli(["--descriptors", str(h5), "--num", "2", "--output", str(tmp / "o.txt"), *extra]) == 1
+    )
+    assert message in capsys.readouterr().err
+    assert not (tmp / "o.txt").exists()
+
+
+def test_missing_file_and_empty_folder(tmp_path, capsys):
+    assert cli(["--descriptors", str(tmp_path / "nope.h5"), "--num", "2"]) == 1
+    assert "nope.h5" in capsys.readouterr().err
+    (tmp_path / "imgs").mkdir()
+    assert cli(["--images", str(tmp_path / "imgs"), "--num", "2"]) == 1
+    assert "no image found" in capsys.readouterr().err
+
+
+def test_whitespace_names_are_refused(tmp_path):
+    h5 = write_h5(tmp_path / "f.h5", {"a b.jpg": unit(1)[0], "c.jpg": unit(1, seed=1)[0]})
+    with pytest.raises(PairsFileError, match="whitespace"):
+        stage.main({"num": 1}, h5, tmp_path / "p.txt")
+    with pytest.raises(PairsFileError, match="whitespace"):
+        write_pairs(tmp_path / "q.txt", [("a b", "c")])
+    assert not (tmp_path / "p.txt").exists()
+
+
+def test_faiss_ivf_larger_than_database_is_a_one_line_error(scene, capsys):
+    pytest.importorskip("faiss")
+    tmp, _, _, h5 = scene
+    argv = ["--descriptors", str(h5), "--num", "3", "--output", str(tmp / "fa.txt")]
+    assert cli([*argv, "--index", "faiss", "--faiss-factory", "IVF1024,Flat"]) == 1
+    err = capsys.readouterr().err
+    assert "IVF1024 needs at least 1024 database descriptors" in err and "Traceback" not in err
+    assert cli([*argv, "--index", "faiss", "--faiss-factory", "IVF4,Nonsense"]) == 1
+    assert "invalid --faiss-factory 'IVF4,Nonsense'" in capsys.readouterr().err
+    assert not (tmp / "fa.txt").exists()
+
+
+def test_resize_max_zero_is_refused(tmp_path, data_dir, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    shutil.copy(sorted((data_dir / "sacre_coeur").glob("*.jpg"))[0], images / "a.jpg")
+    argv = ["--images", str(images), "--num", "2", "--resize-max", "0"]
+    assert cli([*argv, "--weights", str(tmp_path / "no.safetensors")]) == 1
+    assert "--resize-max 0" in capsys.readouterr().err
+
+
+def test_descriptor_files_of_other_models_are_refused(scene, capsys):
+    tmp, _, _, h5 = scene
+    other = write_h5(tmp / "netvlad.h5", {"zz/other.jpg": unit(1, dim=16)[0]})
+    smaller_first = write_h5(tmp / "first.h5", {"aa/first.jpg": unit(1, dim=16)[0]})
+    out = tmp / "p.txt"
+    for argv in (
+        ["--descriptors", str(h5), "--db-descriptors", str(smaller_first), str(h5)],
+        ["--descriptors", str(h5), "--db-descriptors", str(h5), str(other)],
+        ["--descriptors", str(other), "--db-descriptors", str(h5)],
+    ):
+        assert cli([*argv, "--num", "2", "--output", str(out)]) == 1
+        err = capsys.readouterr().err
+        assert "has shape (" in err or "different models" in err, err
+        assert "Traceback" not in err
+    assert not out.exists()
+    # files that record different weights are not compared
+    import h5py
+
+    copy = tmp / "copy.h5"
+    shutil.copy(h5, copy)
+    for path, sha in ((h5, "aa" * 32), (copy, "bb" * 32)):
+        with h5py.File(path, "a") as fd:
+            fd.attrs.update(model="megaloc", weights_sha256=sha)
+    assert cli(["--descriptors", str(h5), "--db-descriptors", str(copy), "--num", "2"]) == 1
+    assert "were made with different weights" in capsys.readouterr().err
+
+
+def test_visualize_without_images_is_refused_before_writing(scene, capsys):
+    tmp, _, _, h5 = scene
+    out = tmp / "p.txt"
+    argv = ["--descriptors", str(h5), "--num", "2", "--output", str(out)]
+    assert cli([*argv, "--visualize", str(tmp / "viz")]) == 1
+    assert "--visualize needs --images" in capsys.readouterr().err
+    assert not out.exists()
+    assert cli([*argv, "--min-score", "nan"]) == 1
+    assert "min_score must be a finite number" in capsys.readouterr().err
+    assert not out.exists()
+    for bad, message in (
+        (["--set", "num=abc"], "conf.num must be an integer >= 0, not 'abc'"),
+        (["--set", "num=2.5"], "conf.num must be an integer >= 0, not 2.5"),
+        (["--set", "unique=maybe"], "conf.unique must be true, false or null"),
+        (["--memory-budget", "nan"], "conf.memory_budget_mb must be a finite number > 0"),
+        (["--memory-budget", "0"], "conf.memory_budget_mb must be a finite number > 0"),
+        (["--set", "min_score=abc"], "conf.min_score must be a finite number, not 'abc'"),
+    ):
+        assert cli([*argv, *bad]) == 1
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_a_file_still_being_extracted_is_flagged(scene, caplog):
+    tmp, _, _, h5 = scene
+    (tmp / "feats.h5.partial").mkdir()  # the journal of an interrupted megaloc-extract
+    with caplog.at_level(logging.WARNING, logger="megaloc_sfm.pairs"):
+        stage.main({"num": 2}, h5, tmp / "p.txt")
+    assert "unfinished extraction" in caplog.text and "rerun the megaloc-extract" in caplog.text
