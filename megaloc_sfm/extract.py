@@ -55,6 +55,7 @@ from .extract_io import (
     HINT,
     DescriptorWriter,
     check_compatible,
+    fold_left_journal,
     journal_dir,
     precheck,
     release_inherited_locks,
@@ -179,6 +180,8 @@ def run(
         if world > 1:
             precheck(output, cheap)
         merged = output if world > 1 else None
+        if model is None and journal_dir(out).exists():  # a killed run: no model needed to fold
+            fold_left_journal(out)
         if model is None and not pending(out, image_dir, names, merged, current):
             return _nothing_to_do(conf, out if out.is_file() else output, names, weights)
     if model is None:

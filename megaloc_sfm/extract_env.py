@@ -68,9 +68,9 @@ def file_attrs(conf: Mapping[str, Any], info: Any) -> dict[str, Any]:
     if info is not None:
         attrs.update(info.as_attrs())
         if not attrs.get("weights_sha256") and getattr(info, "path", None):
-            from .weights import sha256_file
+            from .weights import file_sha256
 
-            attrs["weights_sha256"] = sha256_file(Path(info.path))
+            attrs["weights_sha256"] = file_sha256(Path(info.path))
     else:
         attrs.update(weights="", weights_source="", weights_sha256="", weights_revision="")
     return attrs

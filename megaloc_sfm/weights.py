@@ -9,7 +9,9 @@ environment variable, then the Hugging Face hub (``gberton/MegaLoc``,
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import json
 import logging
 import os
 from dataclasses import dataclass
@@ -25,6 +27,9 @@ logger = logging.getLogger(__name__)
 HUB_REPO = "gberton/MegaLoc"
 HUB_FILE = "model.safetensors"
 ENV_VAR = "MEGALOC_WEIGHTS"
+#: where the SHA-256 of local weights files is remembered (else $XDG_CACHE_HOME/megaloc_sfm)
+CACHE_ENV = "MEGALOC_SFM_CACHE"
+_HASHES_KEPT = 32
 PICKLE_SUFFIXES = (".pt", ".pth", ".ckpt")
 HOW_TO = (
     f"pass --weights PATH (a .safetensors or .pt/.pth/.ckpt file), set {ENV_VAR}=PATH, or "
@@ -62,11 +67,65 @@ class WeightsInfo:
 
 
 def sha256_file(path: Path, chunk: int = 1 << 24) -> str:
+    """The SHA-256 of a file, read in full."""
     h = hashlib.sha256()
     with open(path, "rb") as fd:
         while block := fd.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def hash_cache_file() -> Path:
+    """The JSON file that remembers weights hashes: ``$MEGALOC_SFM_CACHE/weights-sha256.json``.
+
+    Without ``$MEGALOC_SFM_CACHE``: ``$XDG_CACHE_HOME/megaloc_sfm`` (default ``~/.cache``).
+    """
+    root = os.environ.get(CACHE_ENV)
+    if not root:
+        xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+        root = str(Path(xdg) / "megaloc_sfm")
+    return Path(root).expanduser() / "weights-sha256.json"
+
+
+def _read_hashes(cache: Path) -> dict[str, dict]:
+    try:
+        data = json.loads(cache.read_text())
+    except (OSError, ValueError):
+        return {}
+    return {k: v for k, v in data.items() if isinstance(v, dict)} if isinstance(data, dict) else {}
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a (large) weights file, read once per version of the file.
+
+    The hash is remembered in :func:`hash_cache_file` with the file's resolved path,
+    size and modification time, and reused while all three are unchanged, so that
+    each run does not read a 0.9 GB checkpoint again. A cache that cannot be read
+    or written only costs the reading of the file.
+    """
+    path = Path(path).resolve()
+    st = path.stat()
+    stamp = {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    cache = hash_cache_file()
+    hashes = _read_hashes(cache)
+    entry = hashes.get(str(path), {})
+    if all(entry.get(k) == v for k, v in stamp.items()) and isinstance(entry.get("sha256"), str):
+        return entry["sha256"]
+    logger.info("computing the SHA-256 of %s (once per version of the file)", path)
+    digest = sha256_file(path)
+    hashes.pop(str(path), None)
+    hashes[str(path)] = {**stamp, "sha256": digest}  # newest last; the oldest are dropped
+    kept = dict(list(hashes.items())[-_HASHES_KEPT:])
+    tmp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp")
+    try:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(kept, indent=1))
+        os.replace(tmp, cache)
+    except OSError as err:
+        logger.debug("weights hash not remembered in %s: %s", cache, err)
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+    return digest
 
 
 def _local(path: str | Path, source: str) -> WeightsInfo:
@@ -75,7 +134,7 @@ def _local(path: str | Path, source: str) -> WeightsInfo:
     if not p.is_file():
         raise WeightsError(f"weights file not found: {p} (from {where}); {HOW_TO}")
     p = p.resolve()
-    return WeightsInfo(p, source, str(p), sha256=sha256_file(p))
+    return WeightsInfo(p, source, str(p), sha256=file_sha256(p))
 
 
 def _from_hub() -> WeightsInfo:

@@ -20,6 +20,20 @@ and from run to run with several threads, so the stress check (benchmarks/stress
 reruns them with other values."""
 
 
+@pytest.fixture(scope="session", autouse=True)
+def weights_hash_cache(tmp_path_factory: pytest.TempPathFactory):
+    """The weights-hash cache of the session (its CLIs included), not the user's ~/.cache."""
+    from megaloc_sfm.weights import CACHE_ENV
+
+    before = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = str(tmp_path_factory.mktemp("megaloc-cache"))
+    yield Path(os.environ[CACHE_ENV])
+    if before is None:
+        os.environ.pop(CACHE_ENV, None)
+    else:
+        os.environ[CACHE_ENV] = before
+
+
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     """The photos and reference files shipped with the repo (see each SOURCE.txt)."""

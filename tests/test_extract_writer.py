@@ -222,3 +222,35 @@ def test_overwrite_waits_for_the_lock(tmp_path: Path) -> None:
     w2.add(["b.jpg"], _expected("img002.jpg")[None], np.zeros((1, 2)))
     w2.close()
     assert read_descriptors(out)[0] == ["b.jpg"]
+
+
+def test_a_killed_runs_journal_is_folded_without_weights(tmp_path: Path, monkeypatch) -> None:
+    """Resuming needs no model when the killed run had journaled every image."""
+    from conftest import copy_images
+
+    from megaloc_sfm.extract import get_conf, run
+    from megaloc_sfm.extract_env import file_attrs, fingerprint
+    from megaloc_sfm.extract_io import DescriptorWriter, FileBusyError
+
+    images = copy_images(tmp_path / "images", {"a/x.jpg": "lund/images/01.jpg",
+                                               "y.jpg": "lund/images/02.jpg"})  # fmt: skip
+    names, out = ["a/x.jpg", "y.jpg"], tmp_path / "d.h5"
+    conf = get_conf("megaloc-max224")
+    desc = np.random.default_rng(0).standard_normal((2, 8448)).astype(np.float32)
+    w = DescriptorWriter(out, file_attrs(conf, None), fold_every=10**6)
+    w.open()
+    stamps = np.array([fingerprint(images / n) for n in names])
+    w.add(names, desc, np.array([[1024, 768]] * 2), stamps)
+    with pytest.raises(FileBusyError):  # the killed run still holds its lock: nothing is touched
+        run(conf, images, out)
+    w._release_lock()  # ... and now it is gone, its journal never folded (as after SIGKILL)
+    assert not _check_consistent(out) and list(journal_dir(out).glob("batch-*.npz"))
+    monkeypatch.delenv("MEGALOC_WEIGHTS", raising=False)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))  # no weights anywhere
+    report = run(conf, images, out)
+    assert report.skipped == names and not report.extracted and not report.failed
+    assert not journal_dir(out).exists()
+    got_names, got = read_descriptors(out)
+    assert got_names == names
+    np.testing.assert_array_equal(got, desc)

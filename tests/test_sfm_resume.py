@@ -214,6 +214,18 @@ def test_missing_weights_exit_2(small_images: Path, tmp_path: Path, capsys) -> N
     assert "nowhere.safetensors" in err and "MEGALOC_WEIGHTS" in err
 
 
+def test_no_weights_anywhere_exit_2_before_anything_is_written(
+    small_images: Path, tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("MEGALOC_WEIGHTS", raising=False)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))  # an empty Hugging Face cache
+    out = tmp_path / "o"
+    assert sfm_cli.main(["--images", str(small_images), "--outputs", str(out)]) == 2
+    assert "no MegaLoc weights found" in capsys.readouterr().err
+    assert not out.exists()  # no config.yaml or stages.json left behind
+
+
 def test_interrupted_sift_is_redone_without_overwrite(
     small_images: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

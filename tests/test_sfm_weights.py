@@ -95,6 +95,12 @@ def test_descriptors_follow_the_weights_not_their_path(
     assert StageState(out).note("weights")["sha256"] == now  # hashed once, then remembered
     assert sfm_cli.main(argv) == 0
     assert _skipped(out) == ["descriptors", "pairs", "features", "matching", "mapping"]
+    with monkeypatch.context() as m:  # up to date: no weights needed, none looked for
+        m.delenv("MEGALOC_WEIGHTS")
+        m.setenv("HF_HUB_OFFLINE", "1")
+        m.setenv("HF_HOME", str(tmp_path / "empty-hf"))
+        assert sfm_cli.main(argv) == 0
+        assert _skipped(out) == ["descriptors", "pairs", "features", "matching", "mapping"]
     # a setting that changes only the speed of the extraction reruns nothing
     assert sfm_cli.main([*argv, "--set", "descriptors.conf.batch_size=1"]) == 0
     assert _skipped(out) == ["descriptors", "pairs", "features", "matching", "mapping"]

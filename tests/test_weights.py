@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import subprocess
 import sys
@@ -140,3 +142,49 @@ def test_cli_loads_wrapped_pth(tmp_path, data_dir, fill_rule_weights):
     names, desc = read_descriptors(tmp_path / "d.h5")
     assert names == ["a.jpg"] and desc.shape == (1, 8448)
     assert str(path.resolve()) in str(read_attrs(tmp_path / "d.h5"))
+
+
+def test_weights_hash_is_read_once_per_file_version(tmp_path, monkeypatch):
+    import megaloc_sfm.weights as w
+
+    monkeypatch.setenv(w.CACHE_ENV, str(tmp_path / "cache"))
+    f = tmp_path / "model.safetensors"
+    f.write_bytes(b"first version")
+    reads = []
+    real = w.sha256_file
+    monkeypatch.setattr(w, "sha256_file", lambda p: reads.append(p) or real(p))
+    first = w.file_sha256(f)
+    assert first == hashlib.sha256(b"first version").hexdigest()
+    assert w.file_sha256(f) == first and len(reads) == 1  # remembered: not read again
+    assert w.resolve_weights(f).sha256 == first and len(reads) == 1
+    f.write_bytes(b"second version!")  # another size (and mtime): read again
+    assert w.file_sha256(f) == hashlib.sha256(b"second version!").hexdigest()
+    assert len(reads) == 2
+    st = f.stat()
+    f.write_bytes(b"third  version!")  # same size, mtime restored: taken as unchanged
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert w.file_sha256(f) == hashlib.sha256(b"second version!").hexdigest()
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # touched: read again
+    assert w.file_sha256(f) == hashlib.sha256(b"third  version!").hexdigest()
+    assert len(reads) == 3
+
+
+def test_weights_hash_cache_that_is_corrupt_or_unwritable_is_only_a_cost(tmp_path, monkeypatch):
+    import megaloc_sfm.weights as w
+
+    f = tmp_path / "model.safetensors"
+    f.write_bytes(b"weights")
+    digest = hashlib.sha256(b"weights").hexdigest()
+    cache = tmp_path / "cache"
+    monkeypatch.setenv(w.CACHE_ENV, str(cache))
+    cache.mkdir()
+    w.hash_cache_file().write_text("{not json")
+    assert w.file_sha256(f) == digest
+    assert json.loads(w.hash_cache_file().read_text())[str(f.resolve())]["sha256"] == digest
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv(w.CACHE_ENV, str(blocker / "sub"))  # cannot be created
+    assert w.file_sha256(f) == digest
+    monkeypatch.delenv(w.CACHE_ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert w.hash_cache_file() == tmp_path / "xdg" / "megaloc_sfm" / "weights-sha256.json"

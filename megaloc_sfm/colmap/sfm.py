@@ -23,11 +23,12 @@ import pycolmap
 from ..config import merge_conf, save_yaml
 from . import features, matching, reconstruction
 from .checks import writable_folder
-from .retrieval_stages import megaloc_descriptors, megaloc_pairs
+from .descriptors_stage import descriptors_stage, needs_model
+from .retrieval_stages import megaloc_pairs
 from .runner import RUN_RECORD, OutputExistsError, Runner
 from .sfm_conf import RETRIEVALS, check_conf, default_conf, mapping_settings, pairs_name
 from .state import STATE_NAME, file_signature, fingerprint
-from .weights_id import recorded_weights, weights_identity
+from .weights_id import weights_identity
 
 __all__ = [
     "RETRIEVALS",
@@ -54,18 +55,8 @@ WORK_NAME = "mapper-work"
 _SPEED_ONLY = ("num_threads", "device")
 
 
-#: descriptor (megaloc_sfm.extract) settings that change the speed, not the descriptors
-_DESC_SPEED_ONLY = ("batch_size", "num_workers", "device", "fold_every")
-
-
 def _settings(conf: Mapping[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in conf.items() if k not in _SPEED_ONLY}
-
-
-def _desc_settings(desc: Mapping[str, Any]) -> dict[str, Any]:
-    """The descriptor settings that the stage is keyed on (``_DESC_SPEED_ONLY`` left out)."""
-    extract = {k: v for k, v in (desc.get("conf") or {}).items() if k not in _DESC_SPEED_ONLY}
-    return {**desc, "conf": extract}
 
 
 def _images_key(image_dir: Path, names: Sequence[str]) -> list[Any]:
@@ -166,20 +157,30 @@ def main(
         "mapping": [sfm_dir, work],
     }
     replaced = run.check_foreign(plan)
+    img_key = _images_key(images, names)
     ident, known = (None, None)
     if retrieval == "megaloc":  # missing weights: exit status 2 before anything is written
         ident, known = weights_identity(weights, model, run.state.note("weights"))
+        stale, desc = desc_path in replaced, conf["descriptors"]
+        if (
+            model is None
+            and ident is None
+            and needs_model(run, desc, desc_path, images, names, img_key, stale)
+        ):
+            from ..weights import resolve_weights
+
+            resolve_weights(weights)  # the hub download the stage would start, or WeightsError
+            ident, known = weights_identity(weights, None, run.state.note("weights"))
     outputs.mkdir(parents=True, exist_ok=True)
     run.state.start(RUN_RECORD, run_files)
     if known:
         run.state.set_note("weights", known)
     save_yaml(conf, outputs / CONFIG_NAME)
     log_file = start_colmap_log(outputs)
-    img_key = _images_key(images, names)
 
     # 1. global descriptors (megaloc retrieval only), keyed on the weights' SHA-256
     if retrieval == "megaloc":
-        _descriptors_stage(run, conf["descriptors"], images, names, desc_path, img_key,
+        descriptors_stage(run, conf["descriptors"], images, names, desc_path, img_key,
                            ident, desc_path in replaced, weights=weights, model=model)  # fmt: skip
 
     # 2. pairs
@@ -236,57 +237,6 @@ def main(
 
     map_info = run.stage("mapping", map_key, [sfm_dir], make_models, owns=[sfm_dir, work])
     return _finish(conf, run, names, outputs, pair_info, match_info, map_info, log_file)
-
-
-def _descriptors_stage(
-    run: Runner,
-    desc: Mapping[str, Any],
-    images: Path,
-    names: Sequence[str],
-    desc_path: Path,
-    img_key: list[Any],
-    ident: str | None,
-    replaced: bool,
-    *,
-    weights: str | Path | None,
-    model: Any | None,
-) -> None:
-    """MegaLoc descriptors into ``desc_path``, skipped when settings, images and weights agree.
-
-    ``ident``: the SHA-256 of the weights this run would use (None: unknown without
-    a download; then the weights the file records are taken as still current).
-    """
-    recorded = "" if replaced else recorded_weights(desc_path)
-    settings_key = fingerprint({"d": _desc_settings(desc)})
-    before = run.state.data.get("descriptors", {}).get("info", {}).get("settings_key")
-    other_weights = bool(ident and recorded and ident != recorded)
-    if other_weights:
-        logger.info(
-            "%s holds descriptors of other weights (sha256 %s..., now %s...): they are redone",
-            desc_path.name,
-            recorded[:12],
-            str(ident)[:12],
-        )
-
-    def key(w: str | None) -> str:
-        return fingerprint({"d": _desc_settings(desc), "w": w or "", "img": img_key})
-
-    def make_descriptors() -> dict[str, Any]:
-        # same settings and weights: complete the file (new or changed images, or those an
-        # interrupted run did not reach); otherwise, or a foreign file replaced: start anew
-        fresh = replaced or other_weights or (before is not None and before != settings_key)
-        info = megaloc_descriptors(
-            desc, images, names, desc_path, weights=weights, model=model, overwrite=fresh, own=True
-        )
-        return {**info, "settings_key": settings_key}
-
-    run.stage(
-        "descriptors",
-        key(ident or recorded),
-        [desc_path],
-        make_descriptors,
-        final_key=lambda: key(recorded_weights(desc_path) or ident),
-    )
 
 
 def _finish(

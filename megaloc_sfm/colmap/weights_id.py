@@ -55,7 +55,7 @@ def _hub_file() -> Path | None:
 
 def _hashed(path: Path, known: Mapping[str, Any]) -> dict[str, Any]:
     """``{"path", "size", "mtime_ns", "sha256"}`` of ``path``, reusing ``known`` if unchanged."""
-    from ..weights import sha256_file
+    from ..weights import file_sha256
 
     st = path.stat()
     entry: dict[str, Any] = {"path": str(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
@@ -64,8 +64,7 @@ def _hashed(path: Path, known: Mapping[str, Any]) -> dict[str, Any]:
     blob = path.resolve().name
     if _SHA256.fullmatch(blob):  # a Hugging Face cache blob is named by its SHA-256
         return {**entry, "sha256": blob}
-    logger.info("computing the SHA-256 of the weights %s (once per file version)", path)
-    return {**entry, "sha256": sha256_file(path)}
+    return {**entry, "sha256": file_sha256(path)}
 
 
 def weights_identity(
