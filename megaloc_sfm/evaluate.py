@@ -2,8 +2,11 @@
 
 A query counts at N when any of its first N retrieved database images is a
 positive (see :mod:`megaloc_sfm.ground_truth` for where positives come from).
-Queries without any positive are reported and left out, as the VPR benchmarks
-do. Descriptors are extracted into HDF5 files of a cache folder, named after
+Queries without any positive are reported and counted as misses, as the
+evaluation code behind the paper's tables does (``without_positive: skip``
+leaves them out instead). A query that is itself a database image (the same
+file, e.g. one folder given as both) is left out of its own ranking and
+positives. Descriptors are extracted into HDF5 files of a cache folder, named after
 the image folder, the preset and the weights, and reused by later runs.
 
 The recall maths is pure and lives in :mod:`megaloc_sfm.recall`; :func:`evaluate`
@@ -23,7 +26,13 @@ from typing import Any
 import numpy as np
 
 from .config import merge_conf
-from .recall import EvaluationError, first_positive_rank, recall_at_n, split_recall_ns
+from .recall import (
+    EvaluationError,
+    drop_self,
+    first_positive_rank,
+    recall_from_ranks,
+    split_recall_ns,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -32,6 +41,7 @@ default_conf: dict[str, Any] = {
     "extract_overrides": {},  # merged into the preset (e.g. device, num_workers)
     "positive_dist": 25.0,  # metres, for UTM names and EXIF GPS
     "recall_at": [1, 5, 10, 20],
+    "without_positive": "miss",  # queries without a positive: "miss" (count them) or "skip"
     "predictions": {"num": 0, "failures_only": False, "k": 5, "tile_height": 240},
 }
 
@@ -183,6 +193,10 @@ def evaluate(
     ns = sorted({int(n) for n in conf["recall_at"]})
     if not ns or ns[0] < 1:
         raise EvaluationError(f"recall_at must list positive integers, got {conf['recall_at']}")
+    if conf["without_positive"] not in ("miss", "skip"):
+        raise EvaluationError(
+            f"without_positive must be 'miss' or 'skip', not {conf['without_positive']!r}"
+        )
     pconf = conf["predictions"]
     if pconf["num"] > 0:
         if predictions_dir is None:
@@ -209,7 +223,16 @@ def evaluate(
         gt = load_ground_truth(query_dir, q_names, database_dir, db_names, ground_truth, dist)
     for note in gt.notes:
         logger.warning("ground truth: %s", note)
-    has_pos = np.array([len(p) > 0 for p in gt.positives], bool)
+    own = same_files(query_dir, q_names, database_dir, db_names)
+    positives = [p[p != o] for p, o in zip(gt.positives, own, strict=True)]
+    num_own = int((own >= 0).sum())
+    if num_own:
+        logger.warning(
+            "%d query image(s) are also database images (the same files): each is left out of "
+            "its own ranking and positives",
+            num_own,
+        )
+    has_pos = np.array([len(p) > 0 for p in positives], bool)
     without = [n for n, ok in zip(q_names, has_pos, strict=True) if not ok]
     if not has_pos.any():
         raise EvaluationError(
@@ -217,26 +240,31 @@ def evaluate(
             f"(ground truth: {gt.source}, positive distance {conf['positive_dist']} m); "
             "check --database, --queries and the ground truth"
         )
+    skip = conf["without_positive"] == "skip"
     if without:
-        logger.warning("%d query image(s) have no positive and are left out", len(without))
+        how = "left out" if skip else "counted as misses"
+        logger.warning("%d query image(s) have no positive: %s", len(without), how)
     asked = ns
-    ns, left_out = split_recall_ns(asked, len(db_names))
+    num_db = len(db_names) - (1 if num_own else 0)  # what a query that is in it can retrieve
+    ns, left_out = split_recall_ns(asked, num_db)
     if left_out:
         logger.warning("%s", left_out["reason"])
-    k = min(max(asked[-1], int(pconf["k"])), len(db_names))  # predictions.tsv: all asked
+    k = min(max(asked[-1], int(pconf["k"])), num_db)  # predictions.tsv: all asked
     import torch
 
-    scores, indices = topk(torch.from_numpy(q), torch.from_numpy(db), k)
-    scores, indices = scores.numpy(), indices.numpy()
-    sel = np.flatnonzero(has_pos)
-    recall = recall_at_n(indices[sel], [gt.positives[i] for i in sel], ns)
-    first = first_positive_rank(indices, gt.positives)
+    got = min(k + 1, len(db_names)) if num_own else k
+    scores, indices = topk(torch.from_numpy(q), torch.from_numpy(db), got)
+    indices, scores = drop_self(indices.numpy(), scores.numpy(), own, k)
+    sel = np.arange(len(q_names)) if not skip else np.flatnonzero(has_pos)
+    first = first_positive_rank(indices, positives)
+    recall = recall_from_ranks(first[sel], ns)
     result: dict[str, Any] = {
         "recall": {str(n): round(v, 4) for n, v in recall.items()},
         "num_queries": len(q_names),
-        "num_evaluated": int(has_pos.sum()),
+        "num_evaluated": len(sel),
         "num_without_positive": len(without),
         "queries_without_positive": without,
+        "num_self_matches": num_own,
         "num_database": len(db_names),
         "recall_left_out": left_out,
         "ground_truth": gt.source,
@@ -247,6 +275,7 @@ def evaluate(
             "extract_overrides": dict(conf["extract_overrides"]),
             "positive_dist": float(conf["positive_dist"]),
             "recall_at": asked,
+            "without_positive": conf["without_positive"],
             "weights": "(loaded model)" if model is not None else str(weights or "default"),
             "cache_dir": str(cache_dir),
         },
@@ -262,7 +291,7 @@ def evaluate(
         predictions_dir.mkdir(parents=True, exist_ok=True)
         clear_pictures(predictions_dir)  # the pictures an earlier run recorded, nothing else
         write_predictions(
-            predictions_dir / "predictions.tsv", q_names, db_names, indices, scores, gt.positives
+            predictions_dir / "predictions.tsv", q_names, db_names, indices, scores, positives
         )
         drawn = save_retrieval_rows(
             query_dir,
@@ -273,13 +302,24 @@ def evaluate(
             scores,
             predictions_dir,
             select=chosen,
-            positives=gt.positives,
+            positives=positives,
             k=int(pconf["k"]),
             tile_height=int(pconf["tile_height"]),
         )
         record_pictures(predictions_dir, drawn)
         result["predictions"] = {"dir": str(predictions_dir), "pictures": len(chosen)}
     return result
+
+
+def same_files(
+    query_dir: Path, q_names: Sequence[str], db_dir: Path, db_names: Sequence[str]
+) -> np.ndarray:
+    """int ``[Nq]``: the database index of the same file as each query (``-1``: none).
+
+    The same file is the same resolved path (one folder given as both, or a link).
+    """
+    where = {os.path.realpath(db_dir / n): j for j, n in enumerate(db_names)}
+    return np.array([where.get(os.path.realpath(query_dir / n), -1) for n in q_names], np.int64)
 
 
 def main(

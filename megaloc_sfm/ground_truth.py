@@ -136,19 +136,23 @@ def latlon_to_local(
     return np.stack([east, north], axis=1)
 
 
-def parse_utm_name(name: str) -> tuple[float, float, int, str, float | None, float | None] | None:
+def parse_utm_name(
+    name: str,
+) -> tuple[float, float, int | None, str, float | None, float | None] | None:
     """``(east, north, zone, letter, lat, lon)`` from a VPR-style name, or None.
 
     ``"@0543256.96@4178906.92@10@S@37.75545@-122.49264@...@.jpg"``: the fields
     after the first ``@`` of the file name (a folder part is ignored). lat/lon
-    are None when absent.
+    are None when absent; so is the zone when its field is empty (Nordland's
+    names, ``@0@north@@@@@index@...``, hold one planar grid).
     """
     base = name.rsplit("/", 1)[-1]
     parts = base.split("@")
     if len(parts) < 5 or parts[0] != "":
         return None
     try:
-        east, north, zone = float(parts[1]), float(parts[2]), int(parts[3])
+        east, north = float(parts[1]), float(parts[2])
+        zone = int(parts[3]) if parts[3].strip() else None
     except ValueError:
         return None
     letter = parts[4].strip().upper()

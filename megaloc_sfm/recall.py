@@ -55,8 +55,36 @@ def recall_at_n(
         raise ValueError("recall_at_n: every query must have a positive; leave the others out")
     if len(positives) == 0:
         raise ValueError("recall_at_n: no query to evaluate")
-    first = first_positive_rank(ranked, positives)
+    return recall_from_ranks(first_positive_rank(ranked, positives), ns)
+
+
+def recall_from_ranks(first: np.ndarray, ns: Sequence[int]) -> dict[int, float]:
+    """Recall@N in percent from each query's first-positive rank (``-1``: a miss at every N).
+
+    Args:
+        first: int ``[Nq]`` 0-based ranks, as :func:`first_positive_rank` gives.
+    """
+    first = np.asarray(first)
+    if first.size == 0:
+        raise ValueError("recall: no query to evaluate")
     return {int(n): float(100.0 * np.mean((first >= 0) & (first < n))) for n in ns}
+
+
+def drop_self(
+    indices: np.ndarray, scores: np.ndarray, self_index: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each query's ranking without its own database entry, cut to ``k``.
+
+    Args:
+        indices, scores: ``[Nq, K]`` rankings, best first, with ``K >= k + 1`` where
+            a query has an entry of its own (``K >= k`` otherwise).
+        self_index: int ``[Nq]``: the database index of the query itself, ``-1`` if none.
+    Returns:
+        ``(indices [Nq, k], scores [Nq, k])``.
+    """
+    keep = np.asarray(indices) != np.asarray(self_index)[:, None]
+    order = np.argsort(~keep, axis=1, kind="stable")[:, :k]  # kept entries first, in order
+    return np.take_along_axis(indices, order, 1), np.take_along_axis(scores, order, 1)
 
 
 def split_recall_ns(ns: Sequence[int], num_database: int) -> tuple[list[int], dict[str, Any]]:
@@ -102,8 +130,14 @@ def format_recall_table(result: Mapping[str, Any]) -> str:
     if result["num_without_positive"]:
         names = result.get("queries_without_positive") or []
         shown = ", ".join(names[:5]) + (" ..." if len(names) > 5 else "")
+        how = "left out" if result["num_evaluated"] < result["num_queries"] else "counted as misses"
         lines.append(
-            f"{result['num_without_positive']} query image(s) have no positive and were left "
-            f"out: {shown}"
+            f"{result['num_without_positive']} query image(s) have no positive and were {how}: "
+            f"{shown}"
+        )
+    if result.get("num_self_matches"):
+        lines.append(
+            f"{result['num_self_matches']} query image(s) are also database images: each was "
+            "left out of its own ranking and positives"
         )
     return "\n".join(lines)

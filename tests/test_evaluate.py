@@ -25,9 +25,11 @@ from megaloc_sfm.ground_truth import (
 from megaloc_sfm.io.h5 import read_descriptors
 from megaloc_sfm.recall import (
     EvaluationError,
+    drop_self,
     first_positive_rank,
     format_recall_table,
     recall_at_n,
+    recall_from_ranks,
     split_recall_ns,
 )
 
@@ -55,6 +57,16 @@ def test_recall_on_handmade_rankings() -> None:
     assert recall_at_n(padded, [np.array([2]), np.array([-1, 0])], (1, 3)) == {1: 50.0, 3: 50.0}
     with pytest.raises(ValueError, match="positive"):
         recall_at_n(ranked, [*positives[:3], np.array([], np.int64)])
+
+
+def test_recall_counts_queries_without_positive_as_misses_and_drops_self() -> None:
+    # VPR-methods-evaluation's recall: hits / all queries, a query without positive a miss
+    assert recall_from_ranks(np.array([0, 2, -1, -1]), (1, 3)) == {1: 25.0, 3: 50.0}
+    indices = np.array([[3, 0, 1], [1, 2, 0], [2, 0, 1]])
+    scores = np.array([[0.9, 0.8, 0.7], [1.0, 0.6, 0.5], [0.4, 0.3, 0.2]])
+    got_i, got_s = drop_self(indices, scores, np.array([3, 1, -1]), 2)
+    assert got_i.tolist() == [[0, 1], [2, 0], [2, 0]]  # self gone, order kept, cut to k
+    assert got_s.tolist() == [[0.8, 0.7], [0.6, 0.5], [0.4, 0.3]]
 
 
 def test_recall_ns_not_smaller_than_the_database_are_left_out() -> None:
@@ -140,6 +152,17 @@ def test_utm_names_distance_threshold(tmp_path: Path) -> None:
         Image.new("RGB", (8, 8)).save(tmp_path / n)
     with pytest.raises(GroundTruthError, match="--ground-truth"):
         load_ground_truth(tmp_path, ["a.png"], tmp_path, ["b.png"])
+
+
+def test_nordland_names_without_zone_are_one_planar_grid(tmp_path: Path) -> None:
+    """VPR-datasets-downloader's Nordland names: ``@0@north@@@@@index@@@@@@@@.jpg``."""
+    db = [f"@0@{25.0 * i / 10.5:07.1f}@@@@@{i}@@@@@@@@.jpg" for i in range(12)]
+    queries = [f"@0@{25.0 * i / 10.5:07.1f}@@@@@{i}@@@@@@@@.jpg" for i in (0, 5)]
+    assert parse_utm_name(db[3])[:4] == (0.0, 7.1, None, "")
+    gt = load_ground_truth(tmp_path, queries, tmp_path, db, positive_dist=25.0)
+    assert gt.source == "utm-names"
+    assert gt.positives[0].tolist() == list(range(11))  # up to 23.8 m away (10 frames)
+    assert gt.positives[1].tolist()[:3] == [5, 4, 6] and len(gt.positives[1]) == 12
 
 
 def test_positives_within_matches_brute_force() -> None:
@@ -310,9 +333,19 @@ def test_utm_named_set_end_to_end(tmp_path: Path, data_dir: Path, fill_rule_mode
     }
     res = evaluate(conf, db_dir, q_dir, cache_dir=tmp_path / "cache", model=fill_rule_model)
     assert res["ground_truth"] == "utm-names"
-    assert res["num_evaluated"] == 2 and res["num_without_positive"] == 1
+    assert res["num_evaluated"] == 3 and res["num_without_positive"] == 1
     assert res["queries_without_positive"] == [_utm_name(e0 + 20.0, n0 + 500.0)]
+    assert res["recall"]["1"] == pytest.approx(200 / 3, abs=1e-3)  # the far query: a miss
+    assert "were counted as misses" in format_recall_table(res)
+    conf["without_positive"] = "skip"
+    res = evaluate(conf, db_dir, q_dir, cache_dir=tmp_path / "cache", model=fill_rule_model)
+    assert res["num_evaluated"] == 2 and res["num_without_positive"] == 1
     assert res["recall"]["1"] == 100.0  # the copies find their originals, the only positives
+    assert "were left out" in format_recall_table(res)
+    conf["without_positive"] = "drop"
+    with pytest.raises(EvaluationError, match="without_positive must be 'miss' or 'skip'"):
+        evaluate(conf, db_dir, q_dir, cache_dir=tmp_path / "cache", model=fill_rule_model)
+    conf["without_positive"] = "miss"
     # 5 m: no query is within reach of any database image
     conf["positive_dist"] = 5.0
     with pytest.raises(EvaluationError, match="no query has a positive"):
@@ -332,3 +365,33 @@ def test_predictions_folder_inside_the_photos_is_refused(tmp_path: Path, data_di
         with pytest.raises(PictureFolderError, match="inside the image folder"):
             evaluate(conf, db_dir, q_dir, predictions_dir=folder, overwrite=True)
     assert (db_dir / "0000000.png").is_file()
+
+
+def test_one_folder_as_queries_and_database_never_retrieves_itself(
+    tmp_path: Path, data_dir: Path, fill_rule_model
+) -> None:
+    """Lund as both sets: each photo is ranked against the 28 others (no 100% by self-match)."""
+    lund = data_dir / "lund" / "images"
+    conf = {
+        "extract": PRESET,
+        "extract_overrides": {"device": "cpu", "num_workers": 0},
+        "predictions": {"num": 2, "k": 3},
+    }
+    preds = tmp_path / "pred"
+    res = evaluate(conf, lund, lund, cache_dir=tmp_path / "cache", model=fill_rule_model,
+                   predictions_dir=preds)  # fmt: skip
+    assert res["num_self_matches"] == 29 == res["num_queries"]
+    assert "left out of its own ranking" in format_recall_table(res)
+    rows = [r.split("\t") for r in (preds / "predictions.tsv").read_text().splitlines()[1:]]
+    assert rows and all(q != d for q, _, d, _, _ in rows)  # never itself
+    assert len(rows) == 29 * 20  # R@20 asked: 20 of the 28 others for each query
+    names = sorted(p.name for p in lund.glob("*.jpg"))
+    gt = load_ground_truth(lund, names, lund, names, positive_dist=25.0)
+    own = {n: i for i, n in enumerate(names)}
+    hits = 0
+    for q, rank, d, _, flag in rows:
+        is_pos = own[d] in gt.positives[own[q]] and own[d] != own[q]
+        assert flag == ("1" if is_pos else "0") or flag == "-"
+        hits += rank == "1" and is_pos
+    assert res["recall"]["1"] == pytest.approx(100.0 * hits / 29, abs=1e-3)
+    assert res["recall"]["1"] < 100.0

@@ -32,6 +32,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=25.0,
         help="metres within which a database image is a positive (UTM names, EXIF GPS); default 25",
     )
+    p.add_argument(
+        "--without-positive",
+        choices=("miss", "skip"),
+        default="miss",
+        help="queries with no positive in the database: count them as misses (default, as the "
+        "evaluation behind the paper's tables does) or skip them",
+    )
     p.add_argument("--output", type=Path, default=None, help="write the results as JSON here")
     p.add_argument(
         "--conf", default="megaloc", help="extraction preset of megaloc-extract (default megaloc)"
@@ -85,6 +92,7 @@ def _body(args: argparse.Namespace) -> int:
         "extract": args.conf,
         "extract_overrides": overrides,
         "positive_dist": args.positive_dist,
+        "without_positive": args.without_positive,
         "predictions": {
             "num": args.save_predictions,
             "failures_only": args.failures,
