@@ -4,22 +4,27 @@
 # multi-similarity loss per sub-batch, one backward per sub-batch, one AdamW step.
 # Set each dataset's root (and msls.descriptors for hard-place batches), e.g.
 #   megaloc-train --config configs/train.yaml --output runs/megaloc \
-#     datasets.0.root=/data/sf_xl/processed/train datasets.1.root=/data/gsv_cities ...
+#     datasets.0.root=/data/sf_xl/raw/train/panoramas datasets.1.root=/data/gsv_cities ...
+# SF-XL: EigenPlaces crops the whole 360 panoramas of raw/train/panoramas (panoramas: true);
+# for the 512x512 crops of processed/train set panoramas: false instead.
+# MSLS: cities: null takes every train_val/ city except the val cities cph and sf (MSLS val).
 seed: 0
 device: auto
 weights: null            # starting point; null: $MEGALOC_WEIGHTS, then the hub
 datasets:
   - type: sf_xl          # EigenPlaces classes: gives 2 sub-batches (frontal, lateral)
-    root: /data/sf_xl/processed/train
+    root: /data/sf_xl/raw/train/panoramas
     cell_size: 15.0
     group_stride: 3
     focal_distance: 10.0
     min_images: 4
-    panoramas: true
+    panoramas: true      # whole 360 panoramas, cropped towards each class's focal point
   - type: gsv_cities
     root: /data/gsv_cities
   - type: msls           # hard-place batches when descriptors are given
     root: /data/msls
+    cities: null         # every train_val/ city except MSLS's val cities (cph, sf)
+    exclude_panoramas: true  # leave out raw.csv pano=True rows, as mapillary_sls does
     descriptors: null    # e.g. megaloc-extract --images /data/msls --output msls.h5
   - type: colmap         # MegaScenes: reconstructions with their images
     root: /data/megascenes/images

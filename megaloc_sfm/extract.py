@@ -294,6 +294,12 @@ def _nothing_to_do(
     return report
 
 
+NON_FINITE = (
+    "the model gave NaN or infinite values (not stored): check the weights file, or extract "
+    "with --precision fp32 (this run: {precision})"
+)
+
+
 def _extract(
     conf: Mapping[str, Any],
     model: torch.nn.Module,
@@ -331,10 +337,17 @@ def _extract(
         if conf["precision"] != "fp32":
             y = F.normalize(y, dim=-1)
         desc = y.cpu().numpy().astype(np.float16 if conf["as_half"] else np.float32)
-        batch = [n for n, _, _ in items]
-        fps = np.array([fingerprints[n] for n in batch], dtype=np.int64)
-        writer.add(batch, desc, np.array([s for _, _, s in items]), fps)
-        report.extracted.extend(n for n, _, _ in items)
+        ok = np.isfinite(desc).all(axis=1)  # NaN/inf: damaged weights or a precision overflow
+        for (name, _, _), good in zip(items, ok, strict=True):
+            if not good:
+                why = NON_FINITE.format(precision=conf["precision"])
+                logger.warning("%s: %s", name, why)
+                report.failed[name] = why
+        kept = [it for it, good in zip(items, ok, strict=True) if good]
+        batch = [n for n, _, _ in kept]
+        fps = np.array([fingerprints[n] for n in batch], dtype=np.int64).reshape(-1, 2)
+        writer.add(batch, desc[ok], np.array([s for _, _, s in kept]).reshape(-1, 2), fps)
+        report.extracted.extend(batch)
         bar.update(len(items))
 
     with tqdm(total=len(todo), unit="img", desc="megaloc-extract", disable=None) as bar:

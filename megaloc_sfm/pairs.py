@@ -259,8 +259,14 @@ def retrieve(
             f"descriptors ({dwhere}) {db_x.shape[1]}: they come from different models and "
             "cannot be compared"
         )
-    if not np.isfinite(db_x).all() or not np.isfinite(q_x).all():
-        raise PairsError(f"descriptors in {qwhere} / {dwhere} hold NaN or infinite values")
+    for x, names, where in ((db_x, db, dwhere), (q_x, queries, qwhere)):
+        bad = [names[i] for i in np.flatnonzero(~np.isfinite(x).all(axis=1))]
+        if bad:
+            raise PairsError(
+                f"the descriptors of {len(bad)} image(s) in {where} hold NaN or infinite values "
+                f"({', '.join(bad[:5])}{' ...' if len(bad) > 5 else ''}): describe them again "
+                "(megaloc-extract --overwrite, with weights that are intact)"
+            )
 
     num = int(conf["num"])
     exclude = torch.tensor([dpos.get(n, -1) for n in queries], dtype=torch.long)

@@ -129,11 +129,18 @@ def file_sha256(path: str | Path) -> str:
 
 
 def _local(path: str | Path, source: str) -> WeightsInfo:
+    """A local checkpoint, kept under the name given: a link (a Hugging Face snapshot
+    ``model.safetensors`` points at a blob without suffix) keeps its format suffix."""
     p = Path(path).expanduser()
     where = "--weights" if source == "argument" else ENV_VAR
+    if p.is_dir():
+        raise WeightsError(
+            f"weights path {p} (from {where}) is a folder: give the checkpoint file in it "
+            f"(e.g. {p / HUB_FILE})"
+        )
     if not p.is_file():
         raise WeightsError(f"weights file not found: {p} (from {where}); {HOW_TO}")
-    p = p.resolve()
+    p = p.absolute()
     return WeightsInfo(p, source, str(p), sha256=file_sha256(p))
 
 
@@ -165,7 +172,13 @@ def _from_hub() -> WeightsInfo:
 
 
 def resolve_weights(weights: str | Path | None = None) -> WeightsInfo:
-    """Find the checkpoint: explicit path, then ``$MEGALOC_WEIGHTS``, then the hub cache."""
+    """Find the checkpoint: explicit path, then ``$MEGALOC_WEIGHTS``, then the hub cache.
+
+    An empty path given explicitly (``--weights ""``, an unset shell variable) is an
+    error, not a silent fallback; an empty ``$MEGALOC_WEIGHTS`` counts as unset.
+    """
+    if weights is not None and not str(weights).strip():
+        raise WeightsError(f"--weights is empty; give a checkpoint path, or leave it out. {HOW_TO}")
     if weights:
         return _local(weights, "argument")
     env = os.environ.get(ENV_VAR)
@@ -186,7 +199,7 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
         except Exception as err:
             raise WeightsError(
                 f"cannot read {path} as safetensors ({err}); the file may be truncated or "
-                "corrupt: download it again"
+                f"corrupt: {_redownload(path)}"
             ) from err
     elif suffix in PICKLE_SUFFIXES:
         try:
@@ -202,6 +215,17 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
             f"unknown weights format '{suffix}' for {path}: use .safetensors, .pt, .pth or .ckpt"
         )
     return {k.removeprefix("module."): v for k, v in sd.items()}
+
+
+def _redownload(path: Path) -> str:
+    """What to do about a damaged file: a Hugging Face cache file is reused until deleted."""
+    if path.parent.parent.name == "snapshots":
+        blob = path.resolve()
+        return (
+            f"delete {path} and {blob} from the Hugging Face cache so that the next run "
+            "downloads it again, or pass --weights PATH"
+        )
+    return "download it again"
 
 
 def _unwrap(obj: object, path: Path) -> dict[str, torch.Tensor]:
@@ -235,7 +259,10 @@ def check_state_dict(
             more = f", ... ({len(items) - 5} more)" if len(items) > 5 else ""
             problems.append(f"{len(items)} {label}: {', '.join(items[:5])}{more}")
     if problems:
-        raise WeightsError(f"{path} is not a MegaLoc checkpoint: " + "; ".join(problems))
+        raise WeightsError(
+            f"{path} is not a MegaLoc checkpoint: " + "; ".join(problems) + f". Give MegaLoc's "
+            f"{HUB_FILE} ({HUB_REPO}) or a {HUB_FILE} that megaloc-train wrote"
+        )
 
 
 def load_megaloc(

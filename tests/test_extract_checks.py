@@ -81,3 +81,38 @@ def test_bad_device_and_sizes_refused_before_loading(
     assert get_conf("megaloc-max126")["preprocessing"]["resize_max"] == 126
     assert get_conf("megaloc-126")["preprocessing"]["resize"] == 126
     assert get_conf({"device": "cuda:1"})["device"] == "cuda:1"
+
+
+def test_non_finite_descriptors_are_failures_not_stored(
+    tmp_path: Path, data_dir: Path, fill_rule_model, fill_rule_weights: Path
+) -> None:
+    """A model that gives NaN (damaged weights, an fp16 overflow): reported, never written."""
+    import torch
+    from conftest import copy_images
+
+    from megaloc_sfm.extract import run
+    from megaloc_sfm.io.h5 import read_descriptors
+    from megaloc_sfm.weights import resolve_weights
+
+    class NanForWide(torch.nn.Module):  # NaN for the landscape photo, real values otherwise
+        def __init__(self) -> None:
+            super().__init__()
+            self.net = fill_rule_model
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            y = self.net(x)
+            return y * float("nan") if x.shape[-1] > x.shape[-2] else y
+
+    sources = {"wide.jpg": "lund/images/01.jpg", "tall.jpg": "sacre_coeur/02928139_3448003521.jpg"}
+    images = copy_images(tmp_path / "img", sources)
+    conf = {**get_conf("megaloc-max168"), "num_workers": 0}
+    out = tmp_path / "f.h5"
+    info = resolve_weights(fill_rule_weights)
+    report = run(conf, images, out, model=NanForWide(), weights_info=info)
+    assert report.extracted == ["tall.jpg"] and list(report.failed) == ["wide.jpg"]
+    assert (
+        "NaN or infinite" in report.failed["wide.jpg"]
+        and "--precision fp32" in report.failed["wide.jpg"]
+    )
+    names, desc = read_descriptors(out)
+    assert names == ["tall.jpg"] and bool(torch.isfinite(torch.from_numpy(desc)).all())

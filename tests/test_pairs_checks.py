@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import shutil
 
+import h5py
 import pytest
 from conftest import unit, write_h5
 
@@ -45,6 +46,30 @@ def test_whitespace_names_are_refused(tmp_path):
     with pytest.raises(PairsFileError, match="whitespace"):
         write_pairs(tmp_path / "q.txt", [("a b", "c")])
     assert not (tmp_path / "p.txt").exists()
+
+
+def test_names_a_pairs_file_would_lose_or_cannot_read_are_refused(tmp_path, capsys):
+    """'#...' lines are comments to hloc and COLMAP; names that are not UTF-8 are no text."""
+    names = {"#a.jpg": unit(1)[0], "b.jpg": unit(1, seed=1)[0], "c.jpg": unit(1, seed=2)[0]}
+    h5 = write_h5(tmp_path / "hash.h5", names)
+    assert cli(["--descriptors", str(h5), "--num", "1", "--output", str(tmp_path / "p.txt")]) == 1
+    assert "start with '#'" in capsys.readouterr().err and not (tmp_path / "p.txt").exists()
+    bad = tmp_path / "latin1.h5"
+    with h5py.File(bad, "w") as fd:
+        for name, value in ((b"lat\xe9.jpg", unit(1)[0]), (b"b.jpg", unit(1, seed=1)[0])):
+            fd.create_group(name).create_dataset("global_descriptor", data=value)
+    assert cli(["--descriptors", str(bad), "--num", "1", "--output", str(tmp_path / "p.txt")]) == 1
+    err = capsys.readouterr().err
+    assert "not UTF-8" in err and "lat\\xe9.jpg" in err and "Traceback" not in err
+
+
+def test_non_finite_descriptors_are_named(tmp_path, capsys):
+    vals = {f"{c}.jpg": unit(1, seed=i)[0] for i, c in enumerate("abcd")}
+    vals["c.jpg"] = vals["c.jpg"] * float("nan")
+    h5 = write_h5(tmp_path / "nan.h5", vals)
+    assert cli(["--descriptors", str(h5), "--num", "1", "--output", str(tmp_path / "p.txt")]) == 1
+    err = capsys.readouterr().err
+    assert "1 image(s)" in err and "(c.jpg)" in err and "megaloc-extract --overwrite" in err
 
 
 def test_faiss_ivf_larger_than_database_is_a_one_line_error(scene, capsys):

@@ -68,6 +68,7 @@ def test_renamed_tensor_is_listed(tmp_path):
     msg = str(err.value)
     assert "189 missing" in msg and "1 unexpected: aggregator.linear.biasX" in msg
     assert "184 more" in msg  # the first five are named, the rest counted
+    assert msg.endswith("or a model.safetensors that megaloc-train wrote")  # what to do
 
 
 def test_wrong_shape_is_listed(tmp_path, fill_rule_weights):
@@ -91,6 +92,36 @@ def test_unknown_suffix(tmp_path):
     path.write_bytes(b"0")
     with pytest.raises(WeightsError, match="unknown weights format"):
         load_state_dict(path)
+
+
+def test_a_link_to_a_blob_keeps_the_format_of_the_name_given(tmp_path, monkeypatch):
+    """A Hugging Face snapshot path links ``model.safetensors`` to a blob without suffix."""
+    snap = tmp_path / "hub" / "models--gberton--MegaLoc" / "snapshots" / "rev1"
+    blobs = tmp_path / "hub" / "models--gberton--MegaLoc" / "blobs"
+    snap.mkdir(parents=True)
+    blobs.mkdir()
+    save_file({"x": torch.ones(3)}, str(blobs / "0b9a3f"))
+    (snap / "model.safetensors").symlink_to("../../blobs/0b9a3f")
+    for weights in (snap / "model.safetensors", None):
+        if weights is None:  # the same link through $MEGALOC_WEIGHTS
+            monkeypatch.setenv(ENV_VAR, str(snap / "model.safetensors"))
+        info = resolve_weights(weights)
+        assert info.path.name == "model.safetensors"
+        assert load_state_dict(info.path)["x"].tolist() == [1.0, 1.0, 1.0]
+    (blobs / "0b9a3f").write_bytes(b"garbage")  # a damaged cached file: reused until deleted
+    with pytest.raises(WeightsError, match=r"delete .* from the Hugging Face cache") as err:
+        load_state_dict(snap / "model.safetensors")
+    assert str(blobs / "0b9a3f") in str(err.value)
+
+
+def test_a_folder_or_an_empty_path_as_weights_is_said_so(tmp_path, monkeypatch):
+    with pytest.raises(WeightsError, match="is a folder: give the checkpoint file in it"):
+        resolve_weights(tmp_path)
+    monkeypatch.setenv(ENV_VAR, str(tmp_path))
+    with pytest.raises(WeightsError, match=f"from {ENV_VAR}\\) is a folder"):
+        resolve_weights()
+    with pytest.raises(WeightsError, match="--weights is empty"):  # not a silent fallback
+        resolve_weights("")
 
 
 def test_offline_without_weights_gives_one_clear_message(tmp_path):

@@ -49,12 +49,23 @@ def list_names(path: str | Path, key: str = DESCRIPTOR_KEY) -> list[str]:
 
     # h5o.visit with object info: the same walk as hloc's visititems, without
     # creating a Python object (and a File) per node, which is ~5x slower
+    undecodable: list[bytes] = []
+
     def visit(name: bytes, info: h5py.h5o.ObjInfo) -> None:
         if info.type == h5py.h5o.TYPE_DATASET and name.endswith(tail):
-            names.append(name[: -len(tail)].decode())
+            try:
+                names.append(name[: -len(tail)].decode())
+            except UnicodeDecodeError:
+                undecodable.append(name[: -len(tail)])
 
     with _open(Path(path)) as fd:
         h5py.h5o.visit(fd.id, visit, info=True)
+    if undecodable:
+        shown = ", ".join(repr(n) for n in undecodable[:3])
+        raise DescriptorFileError(
+            f"{path} holds {len(undecodable)} entry name(s) that are not UTF-8 ({shown}); "
+            "image names must be UTF-8 text: rename those images and describe them again"
+        )
     return sorted(set(names))
 
 

@@ -25,12 +25,17 @@ def _show(names: Sequence[str], n: int = 10) -> str:
 
 
 def check_pair_names(names: Iterable[str], where: str) -> None:
-    """Raise PairsFileError listing names that a pairs file cannot hold (whitespace, empty)."""
-    bad = sorted({n for n in names if not n or any(c.isspace() for c in n)})
+    """Raise PairsFileError listing names that a pairs file cannot hold.
+
+    Those are empty names, names with whitespace (hloc and COLMAP split lines on
+    it) and names starting with ``#`` (their lines are read as comments).
+    """
+    bad = sorted({n for n in names if not n or n[0] == "#" or any(c.isspace() for c in n)})
     if bad:
         raise PairsFileError(
-            f"{len(bad)} image name(s) from {where} are empty or contain whitespace, which pairs "
-            f"files cannot hold (hloc and COLMAP split on spaces): {_show(bad)}"
+            f"{len(bad)} image name(s) from {where} are empty, contain whitespace or start with "
+            "'#', which pairs files cannot hold (hloc and COLMAP split lines on spaces and skip "
+            f"those starting with '#'): {_show(bad)}; rename the images and describe them again"
         )
 
 

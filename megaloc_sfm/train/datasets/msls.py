@@ -5,7 +5,20 @@ Layout (the MSLS release)::
     root/train_val/{city}/{query,database}/images/{key}.jpg
     root/train_val/{city}/{query,database}/postprocessed.csv   key, easting, northing, ...
     root/train_val/{city}/{query,database}/seq_info.csv        key, sequence_key, frame_number
-    root/train_val/{city}/{query,database}/raw.csv             key, lon, lat, ca, ... (optional)
+    root/train_val/{city}/{query,database}/raw.csv             key, lon, lat, ca, captured_at, pano
+                                                                (optional; pano optional)
+
+Cities: ``cities: null`` (the default) takes every city folder under
+``train_val/`` except MSLS's validation cities ``cph`` and ``sf``
+(:data:`MSLS_VAL_CITIES`, the ``val`` split of mapillary_sls), which the
+release ships in the same folder: training on them would leak MSLS val, the
+benchmark the paper reports. An explicit ``cities:`` list is used as given (a
+warning names any validation city in it).
+
+Panoramas: rows of ``raw.csv`` with ``pano`` True (360 panoramas) are left out,
+as mapillary_sls does (``exclude_panos``), and counted in the log;
+``exclude_panoramas: false`` keeps them. A ``raw.csv`` without the column (or
+no ``raw.csv``) means no panoramas.
 
 Places: per city, images are visited in a fixed random order; an image at
 least ``place_spacing`` metres from every earlier centre becomes a centre, and
@@ -36,9 +49,15 @@ from .base import DatasetError, ImageRef, TrainSource, require_dir
 
 logger = logging.getLogger(__name__)
 
+MSLS_VAL_CITIES: tuple[str, ...] = ("cph", "sf")
+"""The validation cities of MSLS (mapillary_sls ``default_cities['val']``)."""
+
+_TRUE, _FALSE = ("true", "1"), ("false", "0", "")
+
 default_conf: dict[str, Any] = {
     "root": None,
     "cities": None,
+    "exclude_panoramas": True,
     "radius": 25.0,
     "place_spacing": 100.0,
     "max_angle": 45.0,
@@ -54,8 +73,31 @@ def _read_csv(path: Path) -> dict[str, dict[str, str]]:
         return {row["key"]: row for row in csv.DictReader(f)}
 
 
+def _is_pano(value: str | None, raw_csv: Path, key: str) -> bool:
+    """The ``pano`` field of a ``raw.csv`` row (True/False as pandas writes it; empty: False)."""
+    text = (value or "").strip().lower()
+    if text in _TRUE:
+        return True
+    if text in _FALSE:
+        return False
+    raise DatasetError(f"{raw_csv}: row {key}: pano must be True or False, got {value!r}")
+
+
+def _compass(value: str | None, raw_csv: Path, key: str) -> float | None:
+    """The ``ca`` (compass angle) field of a ``raw.csv`` row, None when absent or empty."""
+    if value in (None, ""):
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        raise DatasetError(
+            f"{raw_csv}: row {key}: ca (compass angle) must be a number, got {value!r}"
+        ) from None
+
+
 def read_city(city_dir: Path) -> list[dict[str, Any]]:
-    """All images of one city: dicts with path, xy (easting, northing), seq, ca (or None)."""
+    """All images of one city: dicts with path, xy (easting, northing), seq, ca (or None)
+    and pano (``raw.csv``'s ``pano`` column; False when the file or column is absent)."""
     images = []
     for sub in ("database", "query"):
         d = city_dir / sub
@@ -64,28 +106,30 @@ def read_city(city_dir: Path) -> list[dict[str, Any]]:
             continue
         rows = _read_csv(post)
         seqs = _read_csv(d / "seq_info.csv") if (d / "seq_info.csv").is_file() else {}
-        raw = _read_csv(d / "raw.csv") if (d / "raw.csv").is_file() else {}
+        raw_csv = d / "raw.csv"
+        raw = _read_csv(raw_csv) if raw_csv.is_file() else {}
         for key, row in rows.items():
             try:
                 xy = (float(row["easting"]), float(row["northing"]))
             except (KeyError, ValueError) as err:
                 raise DatasetError(f"{post}: row {key} lacks easting/northing") from err
-            ca = raw.get(key, {}).get("ca")
-            try:
-                ca = float(ca) if ca not in (None, "") else None
-            except ValueError:
-                raise DatasetError(
-                    f"{d / 'raw.csv'}: row {key}: ca (compass angle) must be a number, got {ca!r}"
-                ) from None
+            raw_row = raw.get(key, {})
             images.append(
                 {
                     "path": d / "images" / f"{key}.jpg",
                     "xy": xy,
                     "seq": seqs.get(key, {}).get("sequence_key", f"{sub}:{key}"),
-                    "ca": ca,
+                    "ca": _compass(raw_row.get("ca"), raw_csv, key),
+                    "pano": _is_pano(raw_row.get("pano"), raw_csv, key),
                 }
             )
     return images
+
+
+def drop_panoramas(images: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], int]:
+    """``images`` without the 360 panoramas (``pano`` True), and how many were left out."""
+    kept = [im for im in images if not im.get("pano")]
+    return kept, len(images) - len(kept)
 
 
 def make_places(images: list[dict[str, Any]], conf: dict[str, Any], seed: int = 0):
@@ -209,17 +253,59 @@ class MSLSSource(TrainSource):
         return [spread_sequences(rng, self.places[usable[i]][1], per_place) for i in picked]
 
 
+def select_cities(base: Path, cities: list[str] | None) -> list[str]:
+    """The city folders to train on: ``cities`` as given, or by default every city folder
+    under ``base`` except MSLS's validation cities (:data:`MSLS_VAL_CITIES`)."""
+    if cities:
+        val = [c for c in cities if c in MSLS_VAL_CITIES]
+        if val:
+            logger.warning(
+                "msls.cities names %s, MSLS's validation cities: do not report MSLS val "
+                "results for weights trained on them",
+                ", ".join(val),
+            )
+        return list(cities)
+    present = sorted(d.name for d in base.iterdir() if d.is_dir())
+    chosen = [c for c in present if c not in MSLS_VAL_CITIES]
+    left_out = [c for c in present if c in MSLS_VAL_CITIES]
+    if left_out:
+        logger.info(
+            "msls: leaving out %s, MSLS's validation cities (list them in msls.cities to "
+            "train on them)",
+            ", ".join(left_out),
+        )
+    if not chosen:
+        why = (
+            f": only the validation cities {', '.join(left_out)}, left out by default "
+            "(list them in msls.cities to train on them)"
+            if left_out
+            else ""
+        )
+        raise DatasetError(f"no MSLS training city folder under {base}{why}")
+    return chosen
+
+
 def build(conf: dict[str, Any]) -> list[TrainSource]:
     root = require_dir(conf["root"], "MSLS dataset")
     base = root / "train_val" if (root / "train_val").is_dir() else root
-    cities = conf["cities"] or sorted(d.name for d in base.iterdir() if d.is_dir())
+    cities = select_cities(base, conf["cities"])
     places, city_of = [], []
+    panoramas = 0
     for c, city in enumerate(cities):
         if not (base / city).is_dir():
             raise DatasetError(f"MSLS city folder not found: {base / city}")
-        city_places = make_places(read_city(base / city), conf)
+        images = read_city(base / city)
+        if conf["exclude_panoramas"]:
+            images, dropped = drop_panoramas(images)
+            panoramas += dropped
+        city_places = make_places(images, conf)
         places += city_places
         city_of += [c] * len(city_places)
+    if panoramas:
+        logger.info(
+            "msls: left out %d panoramas (raw.csv pano=True); exclude_panoramas: false keeps them",
+            panoramas,
+        )
     if not places:
         raise DatasetError(f"no MSLS place with {conf['min_images']} images found under {base}")
     return [MSLSSource(places, city_of, conf, root)]

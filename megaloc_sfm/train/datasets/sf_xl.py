@@ -13,10 +13,19 @@ axis of its image positions (the street direction) gives two focal points
 ``focal_distance`` metres from the centre: *frontal* along the street and
 *lateral* across it. Each class then shows its focal point:
 
-- ``panoramas: true`` (SF-XL's processed 360 panoramas, as EigenPlaces uses):
-  every image of the cell is cropped towards the focal point;
-- ``panoramas: false`` (already cropped views): only images whose heading is
-  within ``heading_tolerance`` degrees of the bearing to the focal point.
+- ``panoramas: true``: ``root`` is SF-XL's ``raw/train/panoramas`` (whole 360
+  panoramas, 3328 x 512), as EigenPlaces trains; every image of the cell is
+  cropped towards the focal point. An image whose width is less than
+  :data:`MIN_PANORAMA_RATIO` times its height is not a panorama (e.g. the
+  512 x 512 crops of ``processed/train``): build (for a few images) and
+  loading (for every image) refuse it with a DatasetError naming the file;
+- ``panoramas: false`` (already cropped views, e.g. ``processed/train``): only
+  images whose heading is within ``heading_tolerance`` degrees of the bearing
+  to the focal point.
+
+Names with 10 or more ``@`` fields whose east, north or heading field is
+empty or not a number (e.g. SF-XL's query names, which have no heading) are
+skipped with one warning that counts them.
 
 :func:`build` returns two sources, ``sf_xl_frontal`` and ``sf_xl_lateral``,
 i.e. two sub-batches per iteration as in the paper.
@@ -24,13 +33,20 @@ i.e. two sub-batches per iteration as in the paper.
 
 from __future__ import annotations
 
+import logging
+import math
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .base import DatasetError, ImageRef, TrainSource, choose, require_dir
+from .base import DatasetError, ImageRef, TrainSource, choose, crop_panorama, require_dir
+
+logger = logging.getLogger(__name__)
+
+MIN_PANORAMA_RATIO = 2.0
+"""Width / height below which an image is not an equirectangular panorama (SF-XL's: 6.5)."""
 
 default_conf: dict[str, Any] = {
     "root": None,
@@ -45,11 +61,87 @@ default_conf: dict[str, Any] = {
 
 
 def parse_name(name: str) -> tuple[float, float, float]:
-    """``(utm_east, utm_north, heading)`` from an SF-XL file name; ValueError if it is not one."""
+    """``(utm_east, utm_north, heading)`` from an SF-XL file name.
+
+    Raises ValueError if it is not one, or if one of these fields is empty,
+    not a number or not finite.
+    """
     fields = Path(name).name.split("@")
     if len(fields) < 10:
         raise ValueError(f"not an SF-XL name (need 10+ '@' fields): {name}")
-    return float(fields[1]), float(fields[2]), float(fields[9])
+    try:
+        values = float(fields[1]), float(fields[2]), float(fields[9])
+    except ValueError:
+        raise ValueError(f"SF-XL name without numeric east, north and heading: {name}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"SF-XL name with a non-finite east, north or heading: {name}")
+    return values
+
+
+def usable_names(names: list[str], root: Path) -> list[str]:
+    """The SF-XL-style names (9+ ``@``) among ``names`` whose east, north and heading parse.
+
+    Other SF-XL-style names are skipped with one warning counting them; DatasetError
+    naming ``root`` when none is left.
+    """
+    candidates = [n for n in names if n.rsplit("/", 1)[-1].count("@") >= 9]
+    if not candidates:
+        raise DatasetError(f"no SF-XL images (@UTM_east@UTM_north@...@heading@... names) in {root}")
+    kept, bad = [], []
+    for n in candidates:
+        try:
+            parse_name(n)
+        except ValueError:
+            bad.append(n)
+        else:
+            kept.append(n)
+    if bad:
+        logger.warning(
+            "sf_xl: skipped %d image(s) under %s whose name has an empty or non-numeric east, "
+            "north or heading field (field 1, 2 or 9), e.g. %s",
+            len(bad),
+            root,
+            bad[0],
+        )
+    if not kept:
+        raise DatasetError(
+            f"no usable SF-XL image in {root}: all {len(bad)} SF-XL-style names lack a numeric "
+            f"east, north or heading field (field 1, 2 or 9), e.g. {bad[0]}"
+        )
+    return kept
+
+
+def not_a_panorama(path: Path, width: int, height: int) -> DatasetError:
+    """The error for an image too narrow to be a 360 panorama while ``panoramas: true``."""
+    return DatasetError(
+        f"sf_xl.panoramas is true but {path} is {width}x{height}, not a 360 panorama "
+        f"(width < {MIN_PANORAMA_RATIO:g} x height): point sf_xl.root at SF-XL's "
+        "raw/train/panoramas, or set sf_xl.panoramas: false for cropped views (processed/train)"
+    )
+
+
+def image_size(path: Path) -> tuple[int, int] | None:
+    """``(width, height)`` of an image as read (EXIF orientation applied), from its header;
+    None when it cannot be read (training then skips it)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            width, height = im.size
+            if im.getexif().get(0x0112) in (5, 6, 7, 8):  # rotated a quarter turn
+                width, height = height, width
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
+        return None
+    return width, height
+
+
+def check_panoramas(paths: list[Path]) -> None:
+    """DatasetError when the first, middle or last of ``paths`` is not a panorama (a cheap
+    header read, catching a root of cropped views before training starts)."""
+    for i in sorted({0, len(paths) // 2, len(paths) - 1}):
+        size = image_size(paths[i])
+        if size is not None and size[0] < MIN_PANORAMA_RATIO * size[1]:
+            raise not_a_panorama(paths[i], *size)
 
 
 def principal_axis(xy: np.ndarray) -> np.ndarray:
@@ -84,6 +176,19 @@ class SFXLSource(TrainSource):
     @property
     def num_places(self) -> int:
         return max((len(g) for g in self.groups), default=0)
+
+    def load(self, ref: ImageRef) -> np.ndarray:
+        """The image, or for a panorama its crop; DatasetError when a panorama to crop is not
+        one (an image narrower than :data:`MIN_PANORAMA_RATIO` times its height)."""
+        from ...io.images import read_image
+
+        image = read_image(ref.path)
+        if ref.heading is None:
+            return image
+        height, width = image.shape[:2]
+        if width < MIN_PANORAMA_RATIO * height:
+            raise not_a_panorama(ref.path, width, height)
+        return crop_panorama(image, ref.heading, ref.pano_north)
 
     def _groups(self, places: int, per_place: int) -> list[list[tuple[int, int]]]:
         groups = [[c for c in g if len(self.classes[c]) >= per_place] for g in self.groups]
@@ -144,10 +249,9 @@ def build(conf: dict[str, Any]) -> list[TrainSource]:
     from ...io.images import list_images
 
     root = require_dir(conf["root"], "SF-XL dataset")
-    names = [n for n in list_images(root) if n.rsplit("/", 1)[-1].count("@") >= 9]
-    if not names:
-        raise DatasetError(f"no SF-XL images (@UTM_east@UTM_north@...@heading@... names) in {root}")
-    paths = [root / n for n in names]
+    paths = [root / n for n in usable_names(list_images(root), root)]
+    if conf["panoramas"]:
+        check_panoramas(paths)
     sources: list[TrainSource] = []
     for view in conf["views"]:
         if view not in ("frontal", "lateral"):
@@ -157,4 +261,14 @@ def build(conf: dict[str, Any]) -> list[TrainSource]:
     return sources
 
 
-__all__ = ["SFXLSource", "angle_diff", "bearing", "build", "parse_name", "principal_axis"]
+__all__ = [
+    "MIN_PANORAMA_RATIO",
+    "SFXLSource",
+    "angle_diff",
+    "bearing",
+    "build",
+    "check_panoramas",
+    "parse_name",
+    "principal_axis",
+    "usable_names",
+]
