@@ -49,22 +49,34 @@ default_conf: dict[str, Any] = {
 # ----------------------------------------------------------------------------- descriptors
 
 
-def _weights_key(weights: str | Path | None) -> str:
-    if weights is None:
-        return "default:" + os.environ.get("MEGALOC_WEIGHTS", "")
-    p = Path(weights)
-    try:
-        st = p.stat()
-        return f"{p.resolve()}:{st.st_size}:{int(st.st_mtime)}"
-    except OSError:
-        return str(p)
+def weights_record(weights: str | Path | None, model: Any = None) -> dict[str, str]:
+    """``{"weights": where from, "weights_sha256": ...}`` of an evaluation, without loading.
 
+    The SHA-256 (of ``weights`` or ``$MEGALOC_WEIGHTS``, of the Hugging Face cache's
+    file, or the one a loaded ``model`` records) also keys the descriptor cache, so
+    the same weights reached another way reuse it. Empty when unknown.
+    """
+    from .colmap.weights_id import weights_identity
 
-def _model_key(model: Any) -> str:
     info = getattr(model, "weights_info", None)
-    if info is not None and (info.sha256 or info.description):
-        return f"model:{info.sha256 or info.description}"
-    return f"model-object:{id(model)}"  # unidentified weights: never reused by another process
+    if model is not None and info is None:
+        return {"weights": "(loaded model)", "weights_sha256": ""}
+    sha, _ = weights_identity(weights, model)
+    if info is not None:
+        where = str(info.description)
+    elif weights or os.environ.get("MEGALOC_WEIGHTS"):
+        where = str(Path(str(weights or os.environ["MEGALOC_WEIGHTS"])).expanduser().absolute())
+    else:
+        where = "hf://gberton/MegaLoc/model.safetensors (Hugging Face cache)"
+    return {"weights": where, "weights_sha256": sha or ""}
+
+
+def _weights_key(record: dict[str, str], model: Any) -> str:
+    if record["weights_sha256"]:
+        return "sha256:" + record["weights_sha256"]
+    if model is not None:
+        return f"model-object:{id(model)}"  # unidentified weights: never reused by another process
+    return "default:" + record["weights"]
 
 
 def cache_path(cache_dir: Path, image_dir: Path, preset: str, weights_key: str) -> Path:
@@ -99,7 +111,7 @@ def describe(
     ext_conf = merge_conf(extract.get_conf(preset), conf.get("extract_overrides") or {}, "extract")
     cache_dir.mkdir(parents=True, exist_ok=True)
     weights_info = getattr(model, "weights_info", None)
-    weights_key = _weights_key(weights) if model is None else _model_key(model)
+    weights_key = _weights_key(weights_record(weights, model), model)
     out = []
     for image_dir, names in sets:
         h5 = cache_path(cache_dir, image_dir, preset, weights_key)
@@ -276,7 +288,7 @@ def evaluate(
             "positive_dist": float(conf["positive_dist"]),
             "recall_at": asked,
             "without_positive": conf["without_positive"],
-            "weights": "(loaded model)" if model is not None else str(weights or "default"),
+            **weights_record(weights, model),
             "cache_dir": str(cache_dir),
         },
     }

@@ -81,11 +81,15 @@ def shard_path(output: Path, rank: int, world_size: int) -> Path:
     return output.with_name(f"{output.stem}.rank{rank}-of-{world_size}{output.suffix}")
 
 
-def differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+def differences(
+    old: dict[str, Any], new: dict[str, Any], labels: tuple[str, str] = ("in the file", "now")
+) -> list[str]:
     """The settings of ``COMPAT_KEYS`` on which two attribute sets disagree, described.
 
     Weights are compared by SHA-256 when both sides have one, else by description.
+    ``labels``: how the two sides are named in the descriptions.
     """
+    lo, ln = labels
     out = []
     for key in COMPAT_KEYS:
         if key == "weights":
@@ -93,8 +97,8 @@ def differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
             if a and b:
                 if a != b:
                     out.append(
-                        f"weights: sha256 {a[:12]}... ({old.get('weights')}) in the file, "
-                        f"{b[:12]}... ({new.get('weights')}) now"
+                        f"weights: sha256 {a[:12]}... ({old.get('weights')}) {lo}, "
+                        f"{b[:12]}... ({new.get('weights')}) {ln}"
                     )
                 continue
             if not new.get("weights") or not old.get("weights"):
@@ -109,12 +113,12 @@ def differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
                 pa = pb = None
             if isinstance(pa, dict) and isinstance(pb, dict):
                 out.extend(
-                    f"preprocessing.{k}: {pa.get(k)} in the file, {pb.get(k)} now"
+                    f"preprocessing.{k}: {pa.get(k)} {lo}, {pb.get(k)} {ln}"
                     for k in sorted(set(pa) | set(pb))
                     if pa.get(k) != pb.get(k)
                 )
                 continue
-        out.append(f"{key}: {a} in the file, {b} now")
+        out.append(f"{key}: {a} {lo}, {b} {ln}")
     return out
 
 

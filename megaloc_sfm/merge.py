@@ -23,7 +23,7 @@ import numpy as np
 from .config import merge_conf
 from .errors import UserError
 from .extract_env import ExtractError, check_output
-from .extract_io import check_compatible, journal_dir, merge_attrs
+from .extract_io import IncompatibleFileError, differences, journal_dir, merge_attrs
 from .io.h5 import DESCRIPTOR_KEY, FINGERPRINT_KEYS, list_names, read_attrs, write_attrs
 
 logger = logging.getLogger(__name__)
@@ -106,9 +106,13 @@ def _check_inputs(inputs: Sequence[Path], completing: bool = False) -> list[dict
     if not completing:
         _check_shard_sets(inputs, attrs)
     for p, a in zip(inputs[1:], attrs[1:], strict=True):
-        check_compatible(
-            p, attrs[0], a, f"All inputs must come from the same settings as {inputs[0]}."
-        )
+        diff = differences(attrs[0], a, (f"in {inputs[0]}", f"in {p}"))
+        if diff:
+            raise IncompatibleFileError(
+                f"{p} and {inputs[0]} were made with other settings and cannot be merged: "
+                + "; ".join(diff)
+                + ". Merge only files of one megaloc-extract setting (preset, weights)."
+            )
     return attrs
 
 

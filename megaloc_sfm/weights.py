@@ -206,8 +206,9 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
             obj = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as err:
             raise WeightsError(
-                f"cannot read {path} with torch.load(weights_only=True) ({err}); the file may be "
-                "truncated, corrupt, or hold objects other than tensors"
+                f"cannot read {path} with torch.load(weights_only=True) ({type(err).__name__}: "
+                f"{err}); it is not a PyTorch checkpoint, or it is truncated or corrupt, or it "
+                "holds objects other than tensors"
             ) from err
         sd = _unwrap(obj, path)
     else:

@@ -32,6 +32,7 @@ from megaloc_sfm.recall import (
     recall_from_ranks,
     split_recall_ns,
 )
+from megaloc_sfm.weights import resolve_weights
 
 PRESET = "megaloc-max168"  # corridor (160x120) and Lund (-> 168x126) stay small: fast on a CPU
 
@@ -234,8 +235,12 @@ def test_copied_queries_reach_full_recall(tmp_path: Path, data_dir: Path, fill_r
     assert "R@10, R@20 left out" in format_recall_table(result)
 
 
+def _no_model(*args, **kwargs):
+    raise AssertionError("the model was loaded")
+
+
 def test_corridor_end_to_end_cli(
-    tmp_path: Path, data_dir: Path, fill_rule_weights: Path, capsys
+    tmp_path: Path, data_dir: Path, fill_rule_weights: Path, capsys, monkeypatch
 ) -> None:
     from megaloc_sfm.cli.evaluate import main
 
@@ -300,6 +305,20 @@ def test_corridor_end_to_end_cli(
     assert [c.stat().st_mtime_ns for c in cache] == mtimes
     assert json.loads(out.read_text())["recall"] == res["recall"]
     assert sorted(pred.glob("*.png")) == pictures[:2]
+    # the weights are recorded by path and SHA-256; the same file through $MEGALOC_WEIGHTS
+    # reuses the same cache (no model is loaded)
+    sha = resolve_weights(fill_rule_weights).sha256
+    assert res["settings"]["weights_sha256"] == sha
+    assert res["settings"]["weights"] == str(fill_rule_weights)
+    link = tmp_path / "same.safetensors"
+    link.symlink_to(fill_rule_weights)
+    no_flag = [a for i, a in enumerate(argv) if "--weights" not in (a, argv[i - 1])]
+    monkeypatch.setenv("MEGALOC_WEIGHTS", str(link))
+    monkeypatch.setattr("megaloc_sfm.weights.load_megaloc", _no_model)
+    assert main([*no_flag, "--overwrite"]) == 0
+    assert sorted((tmp_path / "megaloc_eval_cache").glob("*.h5")) == cache
+    assert json.loads(out.read_text())["settings"]["weights"] == str(link)
+    monkeypatch.undo()
     # a query photo replaced under the same name is described again, not taken from the cache
     qcache = next(c for c in cache if c.name.startswith("query"))
     before = read_descriptors(qcache, ["0000001.jpg"])[1]
@@ -395,3 +414,12 @@ def test_one_folder_as_queries_and_database_never_retrieves_itself(
         hits += rank == "1" and is_pos
     assert res["recall"]["1"] == pytest.approx(100.0 * hits / 29, abs=1e-3)
     assert res["recall"]["1"] < 100.0
+
+
+def test_every_help_text_reads_as_written() -> None:
+    """argparse %-formats option help but not a description: no stray '%%' either way."""
+    from megaloc_sfm.cli import evaluate, extract, localize, merge, pairs, sfm, train, viz
+
+    for cli in (evaluate, extract, localize, merge, pairs, sfm, train, viz):
+        text = cli.build_parser().format_help()
+        assert "%%" not in text and "%(" not in text, cli.__name__

@@ -116,3 +116,16 @@ def test_non_finite_descriptors_are_failures_not_stored(
     )
     names, desc = read_descriptors(out)
     assert names == ["tall.jpg"] and bool(torch.isfinite(torch.from_numpy(desc)).all())
+
+
+def test_conf_and_resize_max_together_are_refused(tmp_path: Path, data_dir: Path, capsys) -> None:
+    from megaloc_sfm.cli.pairs import main as pairs_cli
+
+    images = data_dir / "sacre_coeur"
+    both = ["--conf", "megaloc-224", "--resize-max", "300", "--weights", str(tmp_path / "no")]
+    assert cli_main(["--images", str(images), "--output", str(tmp_path / "f.h5"), *both]) == 1
+    assert "give --conf or --resize-max, not both" in capsys.readouterr().err
+    argv = ["--images", str(images), "--num", "2", "--output", str(tmp_path / "p.txt"), *both]
+    assert pairs_cli(argv) == 1
+    assert "--conf megaloc-max300" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())

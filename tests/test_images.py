@@ -183,7 +183,14 @@ def test_names_a_pairs_file_cannot_hold_are_refused(tmp_path: Path, data_dir: Pa
     shutil.copy(data_dir / PHOTO, latin1)
     with pytest.raises(ImageListError, match=r"not valid UTF-8.*caf\\udce9\.jpg"):
         list_images(tmp_path)
-    os.unlink(latin1)
+    shutil.copy(data_dir / PHOTO, tmp_path / "#1.jpg")
+    shutil.copy(data_dir / PHOTO, tmp_path / "a b.jpg")
+    with pytest.raises(ImageListError) as err:  # every kind in one message: one rename round
+        list_images(tmp_path)
+    msg = str(err.value)
+    assert "'a b.jpg'" in msg and "'#1.jpg'" in msg and "caf\\udce9.jpg" in msg
+    for name in (latin1, tmp_path / "#1.jpg", tmp_path / "a b.jpg"):
+        os.unlink(name)
     assert list_images(tmp_path) == ["ok.jpg"]
 
 

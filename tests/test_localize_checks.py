@@ -144,3 +144,36 @@ def test_evaluation_file_is_valid_json_with_missing_poses(tmp_path: Path) -> Non
     res = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
     assert res["errors"]["b.jpg"] == [None, None] and res["errors"]["a.jpg"] == [0.0, 0.0]
     assert res["median_translation_error"] is None and res["localized"] == 1
+
+
+def test_evaluation_counts_only_the_queries(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    """--evaluate GT leaves out ground-truth poses of images that were not queried (the
+    queries are those of poses_log.json beside --output) and says how many it evaluated."""
+    gt = {f"ref{i}.jpg": (np.array([1.0, 0, 0, 0]), np.array([float(i), 0, 0])) for i in range(8)}
+    pe.write_poses(tmp_path / "gt.txt", gt)
+    pe.write_poses(tmp_path / "poses.txt", {"ref3.jpg": gt["ref3.jpg"]})
+    log = {"summary": {}, "queries": {"ref3.jpg": {"success": True}, "new.jpg": {}}}
+    (tmp_path / "poses_log.json").write_text(json.dumps(log))
+    argv = ["--output", str(tmp_path / "poses.txt"), "--evaluate", str(tmp_path / "gt.txt")]
+    assert localize_cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "evaluated 1 query(ies) with a ground-truth pose" in out, out
+    assert "(7 ground-truth pose(s) of no query and 1 query(ies) without ground truth" in out
+    assert "0.25m, 2deg: 100.0%" in out, out
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 2, warned
+    assert (
+        "leaving out 7 ground-truth pose(s) of images that were not among the queries" in warned[0]
+    )
+    assert "leaving out 1 query(ies) without a ground-truth pose: new.jpg" in warned[1]
+    res = json.loads((tmp_path / "poses_eval.json").read_text())
+    assert res["evaluated"] == 1 and res["localized"] == 1 and res["not_queried"] == 7
+    assert res["without_ground_truth"] == ["new.jpg"] and list(res["errors"]) == ["ref3.jpg"]
+    assert res["recall"]["0.25m_2deg"] == 1.0 and res["median_translation_error"] == 0.0
+    # an unreadable log is one line, not a traceback
+    (tmp_path / "poses_log.json").write_text("{not json")
+    assert localize_cli.main([*argv, "--overwrite"]) == 1
+    err = capsys.readouterr().err
+    assert "cannot read the query names from" in err and "Traceback" not in err

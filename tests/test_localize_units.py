@@ -56,7 +56,8 @@ def test_recall_and_medians_on_handmade_poses() -> None:
         "extra.jpg": pose(np.eye(3), [0.0, 0.0, 0.0]),  # not in the ground truth: ignored
     }  # q3 missing: a failure
     res = pe.evaluate_poses(est, gt)
-    assert res["queries"] == 4 and res["localized"] == 3
+    assert res["evaluated"] == 4 and res["localized"] == 3
+    assert res["queries"] == 5 and res["without_ground_truth"] == ["extra.jpg"]
     assert res["recall"] == {
         "0.25m_2deg": 0.25,
         "0.5m_5deg": 0.5,
@@ -68,6 +69,30 @@ def test_recall_and_medians_on_handmade_poses() -> None:
     assert res["median_rotation_error_deg"] == pytest.approx(6.0)
     assert res["errors"]["q3.jpg"] == [np.inf, np.inf]
     assert "0.25m, 2deg: 25.0%" in pe.format_recall(res)
+
+
+def test_ground_truth_of_no_query_is_left_out(caplog: pytest.LogCaptureFixture) -> None:
+    """Ground-truth poses of images that were not queried are no failures (the report's
+    repro: a ground truth of 8 poses, one query localized, was 12.5%); a query without a
+    ground-truth pose is left out too; each gets one warning that counts them."""
+    gt = {f"ref{i}.jpg": pose(np.eye(3), [float(i), 0.0, 0.0]) for i in range(8)}
+    est = {"ref3.jpg": pose(rot_z(0.01), [3.0009, 0.0, 0.0])}
+    with caplog.at_level("WARNING", logger="megaloc_sfm.colmap.pose_eval"):
+        res = pe.evaluate_poses(est, gt, queries=["ref3.jpg", "ref5.jpg", "new.jpg"])
+    assert res["evaluated"] == 2 and res["localized"] == 1 and res["queries"] == 3
+    assert res["not_queried"] == 6 and res["without_ground_truth"] == ["new.jpg"]
+    assert set(res["errors"]) == {"ref3.jpg", "ref5.jpg"}  # ref5 was asked for: a failure
+    assert res["recall"]["0.25m_2deg"] == 0.5
+    warnings = [r.getMessage() for r in caplog.records]
+    assert len(warnings) == 2, warnings
+    assert "leaving out 6 ground-truth pose(s)" in warnings[0]
+    assert "ref0.jpg, ref1.jpg, ref2.jpg, ref4.jpg, ref6.jpg ... (1 more)" in warnings[0]
+    assert "leaving out 1 query(ies) without a ground-truth pose: new.jpg" in warnings[1]
+    # the estimate alone (queries not given as names): the same one query counts
+    only = pe.evaluate_poses(est, gt, queries=[])
+    assert only["evaluated"] == 1 and only["recall"]["0.25m_2deg"] == 1.0
+    with pytest.raises(pe.PoseFileError, match="none of the 1 queries has a pose"):
+        pe.evaluate_poses({}, gt, queries=["new.jpg"])
 
 
 def test_transform_pose_moves_centre_and_keeps_view() -> None:

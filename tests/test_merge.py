@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -155,6 +156,9 @@ def test_merge_refusals(sharded, tmp_path: Path) -> None:
     with pytest.raises(IncompatibleFileError, match=r"preprocessing\.resize_max") as err:
         merge(None, [s0, bad], target)
     assert str(bad) in str(err.value) and not target.exists()
+    # each value next to the file that holds it
+    assert re.search(f"preprocessing.resize_max: [^;]+ in {s0}, 512 in {bad}", str(err.value))
+    assert "cannot be merged" in str(err.value) and "added to it" not in str(err.value)
 
     # other weights
     shutil.copy(s1, bad)

@@ -7,7 +7,7 @@ import shutil
 
 import h5py
 import pytest
-from conftest import unit, write_h5
+from conftest import copy_images, unit, write_h5
 
 from megaloc_sfm import pairs as stage
 from megaloc_sfm.cli.pairs import main as cli
@@ -128,15 +128,18 @@ def test_visualize_without_images_is_refused_before_writing(scene, capsys):
     assert "--visualize needs --images" in capsys.readouterr().err
     assert not out.exists()
     assert cli([*argv, "--min-score", "nan"]) == 1
-    assert "min_score must be a finite number" in capsys.readouterr().err
+    assert "--min-score must be a finite number" in capsys.readouterr().err
     assert not out.exists()
     for bad, message in (
-        (["--set", "num=abc"], "conf.num must be an integer >= 0, not 'abc'"),
-        (["--set", "num=2.5"], "conf.num must be an integer >= 0, not 2.5"),
-        (["--set", "unique=maybe"], "conf.unique must be true, false or null"),
-        (["--memory-budget", "nan"], "conf.memory_budget_mb must be a finite number > 0"),
-        (["--memory-budget", "0"], "conf.memory_budget_mb must be a finite number > 0"),
-        (["--set", "min_score=abc"], "conf.min_score must be a finite number, not 'abc'"),
+        (["--set", "num=abc"], "num (from --set) must be an integer >= 0, not 'abc'"),
+        (["--set", "num=2.5"], "num (from --set) must be an integer >= 0, not 2.5"),
+        (["--set", "unique=maybe"], "unique (from --set) must be true, false or null"),
+        (["--memory-budget", "nan"], "--memory-budget must be a finite number > 0"),
+        (["--memory-budget", "0"], "--memory-budget must be a finite number > 0"),
+        (["--num", "-1"], "--num must be an integer >= 0, not -1"),
+        (["--num", "0"], "nothing to do: --num and --sequential are both 0"),
+        (["--set", "foo=1"], "unknown option 'foo'; known options here"),
+        (["--set", "min_score=abc"], "min_score (from --set) must be a finite number, not 'abc'"),
     ):
         assert cli([*argv, *bad]) == 1
         err = capsys.readouterr().err
@@ -150,3 +153,27 @@ def test_a_file_still_being_extracted_is_flagged(scene, caplog):
     with caplog.at_level(logging.WARNING, logger="megaloc_sfm.pairs"):
         stage.main({"num": 2}, h5, tmp / "p.txt")
     assert "unfinished extraction" in caplog.text and "rerun the megaloc-extract" in caplog.text
+
+
+def test_pairs_never_replace_descriptors_or_foreign_pictures(scene, tmp_path, capsys):
+    tmp, _, _, h5 = scene
+    before = h5.read_bytes()
+    for out in (h5, tmp / "other.h5"):  # the input itself; any HDF5 name
+        argv = ["--descriptors", str(h5), "--num", "2", "--output", str(out), "--overwrite"]
+        assert cli(argv) == 1
+        assert "--output" in capsys.readouterr().err
+    assert h5.read_bytes() == before and not (tmp / "other.h5").exists()
+    link = tmp / "feats.txt"
+    link.symlink_to(h5)  # the same file under a text name
+    assert cli(["--descriptors", str(h5), "--num", "2", "--output", str(link), "--overwrite"]) == 1
+    assert "is the descriptor file" in capsys.readouterr().err and h5.read_bytes() == before
+    # --visualize over files no run wrote: refused before any work unless --overwrite
+    images = copy_images(tmp_path / "img", {"a.jpg": "lund/images/01.jpg"})
+    viz = tmp_path / "viz"
+    viz.mkdir()
+    (viz / "pair_matrix.png").write_text("my own file")
+    argv = ["--images", str(images), "--num", "1", "--output", str(tmp_path / "p.txt")]
+    assert cli([*argv, "--visualize", str(viz), "--weights", str(tmp_path / "none")]) == 1
+    err = capsys.readouterr().err
+    assert "no megaloc run wrote (pair_matrix.png)" in err and "--overwrite" in err
+    assert (viz / "pair_matrix.png").read_text() == "my own file"

@@ -33,6 +33,14 @@ def test_multi_similarity_loss_and_mined_fraction():
     assert torch.allclose(hard.loss, ref)
 
 
+def test_missing_metric_learning_package_is_one_line_saying_what_to_install(monkeypatch):
+    from megaloc_sfm.errors import UserError
+
+    monkeypatch.setitem(__import__("sys").modules, "pytorch_metric_learning", None)
+    with pytest.raises(UserError, match=r"pip install 'megaloc_sfm\[train\]'"):
+        MultiSimilarity()
+
+
 def test_lr_schedule_and_number_coercion():
     tc = dict(default_conf["train"], iterations=100, warmup=10, min_lr_ratio=0.1)
     f = [lr_factor(s, dict(tc, schedule="cosine")) for s in range(100)]

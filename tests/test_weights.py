@@ -87,6 +87,13 @@ def test_pickle_with_objects_is_refused(tmp_path):
         load_state_dict(path)
 
 
+def test_a_text_file_named_pt_says_what_it_is_not(tmp_path):
+    path = tmp_path / "bad.pt"
+    path.write_text("hello\n")
+    with pytest.raises(WeightsError, match=r"\(\w+: .*\); it is not a PyTorch checkpoint"):
+        load_state_dict(path)
+
+
 def test_unknown_suffix(tmp_path):
     path = tmp_path / "weights.bin"
     path.write_bytes(b"0")

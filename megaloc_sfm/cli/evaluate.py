@@ -16,7 +16,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Evaluate MegaLoc retrieval: recall@N of queries against a database. "
         "Ground truth, in order: --ground-truth FILE, UTM coordinates in the file names "
         "(@east@north@zone@letter@lat@lon@...@.jpg), GPS in EXIF. Recall@N for N not "
-        "smaller than the database is left out (it would be 100%% whatever the ranking).",
+        "smaller than the database is left out (it would be 100% whatever the ranking).",
     )
     p.add_argument("--database", required=True, type=Path, help="folder of database images")
     p.add_argument("--queries", required=True, type=Path, help="folder of query images")

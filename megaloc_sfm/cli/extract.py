@@ -6,6 +6,7 @@ import argparse
 import logging
 from collections.abc import Sequence
 
+from ..errors import UserError
 from .common import add_common_args, run
 
 logger = logging.getLogger(__name__)
@@ -28,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-list", help="text file of image names (relative to --images) to use")
     p.add_argument(
         "--conf",
-        default="megaloc",
+        default=None,
         help=f"preprocessing preset: {', '.join(confs)}, or any megaloc-<N> (square N) / "
         "megaloc-max<N> (long side N). Default: megaloc (322x322)",
     )
@@ -64,7 +65,12 @@ def _body(args: argparse.Namespace) -> int:
     from ..extract import get_conf
     from ..extract import run as extract
 
-    conf = get_conf(args.conf)
+    if args.conf is not None and args.resize_max is not None:
+        raise UserError(
+            f"give --conf or --resize-max, not both (--resize-max {args.resize_max} is "
+            f"--conf megaloc-max{args.resize_max})"
+        )
+    conf = get_conf(args.conf or "megaloc")
     if args.resize_max is not None:
         conf["preprocessing"].update(resize=None, resize_max=args.resize_max)
         conf["output"] = f"global-feats-megaloc-max{args.resize_max}"

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from .common import add_common_args, add_set_arg, run
+
+logger = logging.getLogger(__name__)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,7 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         metavar="GT_POSES",
-        help="ground-truth poses (same format): print the share within each threshold",
+        help="ground-truth poses (same format): print the share of the queries within each "
+        "threshold (ground-truth poses of images not queried are left out)",
     )
     add_set_arg(p, "features.extraction.sift.max_num_features=4096")
     p.add_argument(
@@ -121,13 +125,46 @@ def _body(args: argparse.Namespace) -> int:
         raise UserError("give --reference/--reference-images/--queries, or --evaluate GT_POSES")
     if args.evaluate is not None:
         result = pose_eval.evaluate_poses(
-            pose_eval.read_poses(args.output), pose_eval.read_poses(args.evaluate)
+            pose_eval.read_poses(args.output),
+            pose_eval.read_poses(args.evaluate),
+            queries=_queried(args.output),
         )
         eval_path.write_text(json.dumps(_finite(result), indent=2))
-        shown = pose_eval.format_recall(result)
-        print(f"{result['localized']}/{result['queries']} localized; {shown}")
+        print(f"{_evaluated_line(result)}; {pose_eval.format_recall(result)}")
         print(f"per-query errors: {eval_path}")
     return 0
+
+
+def _queried(output: Path) -> list[str] | None:
+    """The queries of the run that wrote ``output`` (its ``_log.json``); None without one."""
+    from ..colmap.localize import log_path
+    from ..errors import UserError
+
+    path = log_path(output)
+    if not path.is_file():
+        logger.info("no %s: every ground-truth pose counts as a query", path)
+        return None
+    try:
+        return [str(n) for n in json.loads(path.read_text())["queries"]]
+    except (ValueError, KeyError, TypeError) as err:
+        raise UserError(
+            f"cannot read the query names from {path} ({type(err).__name__}: {err}); "
+            "it is the log megaloc-localize wrote beside --output"
+        ) from err
+
+
+def _evaluated_line(result: dict[str, Any]) -> str:
+    """``evaluated 1 query(ies) with a ground-truth pose (...left out): 1 localized``."""
+    left = []
+    if result["not_queried"]:
+        left.append(f"{result['not_queried']} ground-truth pose(s) of no query")
+    if result["without_ground_truth"]:
+        left.append(f"{len(result['without_ground_truth'])} query(ies) without ground truth")
+    note = f" ({' and '.join(left)} left out)" if left else ""
+    return (
+        f"evaluated {result['evaluated']} query(ies) with a ground-truth pose{note}: "
+        f"{result['localized']} localized"
+    )
 
 
 def _finite(value: Any) -> Any:

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .. import pairs as stage
-from ..config import parse_dotlist
+from ..config import ConfigError, parse_dotlist
 from ..errors import UserError
 from .common import add_common_args, add_set_arg, run
 
@@ -41,8 +41,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="pairs file, or a folder (existing or ending with /) to hold "
         "pairs-megaloc-top<K>.txt (default: that name next to --descriptors, else here)",
     )
-    src.add_argument("--overwrite", action="store_true", help="replace an existing pairs file")
-    src.add_argument("--conf", default="megaloc", help="extraction preset (default megaloc)")
+    src.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing pairs file (and files in the --visualize folder)",
+    )
+    src.add_argument("--conf", default=None, help="extraction preset (default megaloc)")
     src.add_argument("--resize-max", type=int, help="extraction: long side N (preset megaloc-maxN)")
     sel = p.add_argument_group("selection (hloc's pairs_from_retrieval)")
     sel.add_argument("--num", type=int, default=20, help="partners per query (default 20)")
@@ -90,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     eng.add_argument("--memory-budget", type=float, default=512, help="MB per score block")
     eng.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
-    add_set_arg(p, "min_score=0.3", "pairs conf")
+    add_set_arg(p, "min_score=0.3", "pairs conf (they win over the options above)")
     p.add_argument(
         "--visualize",
         type=Path,
@@ -115,13 +119,45 @@ def _pairs_conf(args: argparse.Namespace) -> dict:
         "memory_budget_mb": args.memory_budget,
         "device": args.device,
     }
-    conf.update(parse_dotlist(args.set))
-    return stage.get_conf(conf)
+    sets = parse_dotlist(args.set)
+    conf.update(sets)
+    try:
+        return stage.get_conf(conf)
+    except ConfigError as err:  # name what the user typed, not the conf key
+        msg = str(err).replace("unknown option 'conf.", "unknown option '")
+        for key in sorted(conf, key=len, reverse=True):
+            flag = f"{key} (from --set)" if key in sets else _FLAGS.get(key, key)
+            msg = msg.replace(f"conf.{key}", flag)
+        if "unknown option" in msg:
+            msg += " (from --set)"
+        raise ConfigError(msg) from None
+
+
+#: the option behind each pairs conf key (--set KEY=VALUE overrides them)
+_FLAGS = {
+    "num": "--num",
+    "min_score": "--min-score",
+    "unique": "--unique",
+    "sequential": "--sequential",
+    "index": "--index",
+    "faiss_factory": "--faiss-factory",
+    "nprobe": "--nprobe",
+    "precision": "--precision",
+    "memory_budget_mb": "--memory-budget",
+    "device": "--device",
+}
 
 
 def _preset(args: argparse.Namespace) -> str:
     """The extraction preset: ``megaloc-max<N>`` for --resize-max N, else --conf."""
-    return f"megaloc-max{args.resize_max}" if args.resize_max is not None else args.conf
+    if args.conf is not None and args.resize_max is not None:
+        raise UserError(
+            f"give --conf or --resize-max, not both (--resize-max {args.resize_max} is "
+            f"--conf megaloc-max{args.resize_max})"
+        )
+    return (
+        f"megaloc-max{args.resize_max}" if args.resize_max is not None else args.conf or "megaloc"
+    )
 
 
 def _extract(
@@ -171,6 +207,21 @@ def _descriptor_path(args: argparse.Namespace) -> list[Path] | None:
     return [stage.resolve_output(d, default, "descriptor file") for d in args.descriptors]
 
 
+def _check_output(output: Path, descriptors: Sequence[Path | str | None]) -> None:
+    """Refuse a pairs ``output`` that would replace a descriptor file (before any work)."""
+    import os
+
+    if output.suffix.lower() in (".h5", ".hdf5"):
+        raise UserError(
+            f"--output {output} ends in {output.suffix}: a pairs file is text, and HDF5 names "
+            "are for descriptor files; give a .txt path"
+        )
+    real = os.path.realpath(output)
+    for d in descriptors:
+        if d is not None and os.path.realpath(d) == real:
+            raise UserError(f"--output {output} is the descriptor file {d}; give another --output")
+
+
 def body(args: argparse.Namespace) -> int:
     if args.images is None and args.descriptors is None:
         raise UserError("give --images DIR (extracts what is missing) or --descriptors FILE.h5")
@@ -190,17 +241,22 @@ def body(args: argparse.Namespace) -> int:
         output = base / stage.output_name(conf)
     else:
         output = stage.resolve_output(args.output, stage.output_name(conf))
+    if args.images is not None and descriptors is None:
+        from ..extract import get_conf
+
+        descriptors = output.parent / f"{get_conf(_preset(args))['output']}.h5"
+    _check_output(output, [descriptors, *(paths or []), *(args.db_descriptors or [])])
     if output.exists() and not args.overwrite:
         raise UserError(f"pairs file {output} exists; pass --overwrite or another --output")
+    if args.visualize is not None and not args.overwrite:
+        from ..io.pictures import check_no_foreign_pictures
+
+        check_no_foreign_pictures(args.visualize, "--visualize")
     retrieval = int(conf["num"]) > 0  # else sequential pairs only: names, no descriptors
     pool, failed = None, []
     if args.images is not None:
         from ..io.images import list_images
 
-        if descriptors is None:
-            from ..extract import get_conf
-
-            descriptors = output.parent / f"{get_conf(_preset(args))['output']}.h5"
         names = list_images(args.images, args.image_list)
         if retrieval:
             descriptors.parent.mkdir(parents=True, exist_ok=True)

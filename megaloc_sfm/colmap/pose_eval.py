@@ -7,13 +7,18 @@ so the camera centre is ``-R.T @ t``.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import logging
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..errors import UserError
+
+logger = logging.getLogger(__name__)
+
+_NAMED = 5  # names shown in a warning
 
 # (metres, degrees): the usual outdoor thresholds, then LaMAR's
 THRESHOLDS: tuple[tuple[float, float], ...] = (
@@ -96,19 +101,60 @@ def pose_error(est: Pose, gt: Pose) -> tuple[float, float]:
     return dt, rotation_error_deg(est[0], gt[0])
 
 
+def split_queries(
+    estimates: Mapping[str, Pose],
+    ground_truth: Mapping[str, Pose],
+    queries: Iterable[str] | None = None,
+) -> tuple[list[str], list[str], list[str]]:
+    """``(evaluated, ground truth of no query, queries without ground truth)``, each sorted.
+
+    ``queries``: the names that were asked for (None: every ground-truth name);
+    a name with an estimate always counts as asked.
+    """
+    asked = set(ground_truth if queries is None else queries) | set(estimates)
+    evaluated = sorted(asked & set(ground_truth))
+    return evaluated, sorted(set(ground_truth) - asked), sorted(asked - set(ground_truth))
+
+
+def _few(names: Sequence[str]) -> str:
+    """The first ``_NAMED`` of ``names``, then how many more."""
+    more = f" ... ({len(names) - _NAMED} more)" if len(names) > _NAMED else ""
+    return ", ".join(names[:_NAMED]) + more
+
+
 def evaluate_poses(
     estimates: Mapping[str, Pose],
     ground_truth: Mapping[str, Pose],
     thresholds: Sequence[tuple[float, float]] = THRESHOLDS,
+    queries: Iterable[str] | None = None,
 ) -> dict[str, Any]:
-    """Share of ground-truth queries within each ``(metres, degrees)`` threshold.
+    """Share of the queries with a ground-truth pose that lie within each ``(metres, degrees)``.
 
-    A query without an estimate counts as a failure (infinite error). Median
-    errors are over all ground-truth queries (infinite when half or more failed).
+    ``queries``: the names that were asked for (None: every ground-truth name).
+    Evaluated are the queries with a ground-truth pose; a ground-truth pose of
+    no query, and a query without one, are left out (one warning each, counting
+    them). An evaluated query without an estimate counts as a failure (infinite
+    error); the medians are over the evaluated queries (infinite when half or
+    more failed). ``evaluated`` in the result says how many counted.
     """
-    names = sorted(ground_truth)
-    if not names:
+    if not ground_truth:
         raise PoseFileError("the ground-truth pose file holds no pose")
+    names, not_queried, no_gt = split_queries(estimates, ground_truth, queries)
+    if not_queried:
+        logger.warning(
+            "leaving out %d ground-truth pose(s) of images that were not among the queries: %s",
+            len(not_queried),
+            _few(not_queried),
+        )
+    if no_gt:
+        logger.warning(
+            "leaving out %d query(ies) without a ground-truth pose: %s", len(no_gt), _few(no_gt)
+        )
+    if not names:
+        raise PoseFileError(
+            f"none of the {len(no_gt)} queries has a pose in the ground-truth file "
+            f"({len(ground_truth)} poses of other images): nothing to evaluate"
+        )
     dt = np.full(len(names), np.inf)
     dr = np.full(len(names), np.inf)
     for i, n in enumerate(names):
@@ -116,8 +162,11 @@ def evaluate_poses(
             dt[i], dr[i] = pose_error(estimates[n], ground_truth[n])
     recall = {f"{m:g}m_{d:g}deg": float(np.mean((dt <= m) & (dr <= d))) for m, d in thresholds}
     return {
-        "queries": len(names),
+        "evaluated": len(names),
+        "queries": len(names) + len(no_gt),
         "localized": int(sum(n in estimates for n in names)),
+        "not_queried": len(not_queried),
+        "without_ground_truth": no_gt,
         "recall": recall,
         "median_translation_error": float(np.median(dt)),
         "median_rotation_error_deg": float(np.median(dr)),

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +50,8 @@ CONFIG_NAME = "config.yaml"
 PLOT_NAME = "sfm-topdown.png"
 LOG_PREFIX = "pycolmap-"
 WORK_NAME = "mapper-work"
+LOG_INFO = "pycolmap_log"  # a stage's info: the pycolmap log it was built with
+COLMAP_STAGES = ("features", "matching", "mapping")  # the stages that run pycolmap
 
 # settings that change how fast a stage runs, not what it writes: no rerun when they change
 _SPEED_ONLY = ("num_threads", "device")
@@ -72,49 +74,66 @@ def scan_images(
     ``images``, in any other megaloc-sfm outputs folder there (one holding a
     ``stages.json``), and this pipeline's own pictures and models wherever they
     are, so that a run never takes outputs (``sfm-topdown.png``) for photos.
+    The log names the folders left out.
     """
     from ..io.images import ImageListError, list_images
 
     names = list_images(images, image_list)
     if image_list is not None:
         return names
+    where = _outputs_finder(images, outputs)
+    left = {n: f for n in names if (f := where(n)) is not None}
+    if not left:
+        return names
+    folders = sorted(set(left.values()))
+    shown = ", ".join(folders[:5])
+    logger.info(
+        "leaving %d file(s) in megaloc-sfm outputs folder(s) %s%s out of the images: %s",
+        len(left),
+        shown,
+        f" ... ({len(folders) - 5} more)" if len(folders) > 5 else "",
+        ", ".join(list(left)[:5]) + (" ..." if len(left) > 5 else ""),
+    )
+    kept = [n for n in names if n not in left]
+    if not kept:
+        raise ImageListError(
+            f"every image found in {images} lies in a megaloc-sfm outputs folder ({shown}); "
+            "give the photos' folder as --images and another --outputs"
+        )
+    return kept
+
+
+def _outputs_finder(images: Path, outputs: Path) -> Callable[[str], str | None]:
+    """A function from an image name to the outputs folder it lies in, as the log names it.
+
+    None for a photo; a folder inside ``images``, or ``outputs`` itself for one
+    of its files reached through a link.
+    """
     out, root = Path(os.path.realpath(outputs)), Path(os.path.realpath(images))
     inside = out != root and out.is_relative_to(root)
     own = [out / PLOT_NAME, out / SFM_NAME, out / WORK_NAME]
-
     runs: dict[str, bool] = {}  # sub-folder -> holds a megaloc-sfm run (its stages.json)
 
-    def in_a_run(name: str) -> bool:
+    def run_folder(name: str) -> str | None:
         parts = name.split("/")[:-1]
         for i in range(1, len(parts) + 1):
             sub = "/".join(parts[:i])
             if sub not in runs:
                 runs[sub] = (images / sub / STATE_NAME).is_file()
             if runs[sub]:
-                return True
-        return False
+                return sub
+        return None
 
-    def is_output(name: str) -> bool:
+    def where(name: str) -> str | None:
         real = Path(os.path.realpath(images / name))
-        mine = (inside and real.is_relative_to(out)) or any(real.is_relative_to(p) for p in own)
-        return mine or in_a_run(name)
+        if inside and real.is_relative_to(out):
+            return str(images / out.relative_to(root))
+        if any(real.is_relative_to(p) for p in own):  # reached through a link
+            return str(outputs)
+        sub = run_folder(name)
+        return None if sub is None else str(images / sub)
 
-    left = [n for n in names if is_output(n)]
-    if not left:
-        return names
-    logger.info(
-        "leaving %d file(s) of megaloc-sfm outputs folders (%s, ...) out of the images: %s",
-        len(left),
-        outputs,
-        ", ".join(left[:5]) + (" ..." if len(left) > 5 else ""),
-    )
-    kept = [n for n in names if n not in set(left)]
-    if not kept:
-        raise ImageListError(
-            f"every image found in {images} lies in the outputs folder {outputs}; give the "
-            "photos' folder as --images and another --outputs"
-        )
-    return kept
+    return where
 
 
 def main(
@@ -176,7 +195,7 @@ def main(
     if known:
         run.state.set_note("weights", known)
     save_yaml(conf, outputs / CONFIG_NAME)
-    log_file = start_colmap_log(outputs)
+    log = ColmapLog(outputs)  # started by the first pycolmap stage that runs, if any
 
     # 1. global descriptors (megaloc retrieval only), keyed on the weights' SHA-256
     if retrieval == "megaloc":
@@ -211,7 +230,7 @@ def main(
         features.extract_database(conf["features"], images, database, names)
         return {"images": len(names)}
 
-    run.stage("features", feat_key, [database], make_features)
+    run.stage("features", feat_key, [database], log.wrap(make_features))
 
     # 4. matching of exactly those pairs, with geometric verification; done only when every
     # listed pair is in the database (a redo clears what an interrupted run left)
@@ -223,7 +242,7 @@ def main(
             db.clear_two_view_geometries()
         return matching.match_database(conf["matching"], database, pairs_path)
 
-    match_info = run.stage("matching", match_key, [database], make_matches, owns=[])
+    match_info = run.stage("matching", match_key, [database], log.wrap(make_matches), owns=[])
 
     # 5. mapping (keyed on the options of the mapper in use only)
     map_key = fingerprint({"m": mapping_settings(conf["mapping"]), "k": match_key})
@@ -235,8 +254,8 @@ def main(
         _remove_tree(work)
         return {"models": counts}
 
-    map_info = run.stage("mapping", map_key, [sfm_dir], make_models, owns=[sfm_dir, work])
-    return _finish(conf, run, names, outputs, pair_info, match_info, map_info, log_file)
+    map_info = run.stage("mapping", map_key, [sfm_dir], log.wrap(make_models), owns=[sfm_dir, work])
+    return _finish(conf, run, names, outputs, pair_info, match_info, map_info)
 
 
 def _finish(
@@ -247,7 +266,6 @@ def _finish(
     pair_info: Mapping[str, Any],
     match_info: Mapping[str, Any],
     map_info: Mapping[str, Any],
-    log_file: Path | None,
 ) -> Path:
     """Write ``summary.json`` (and the top-down plot); MappingError when the model falls short."""
     sfm_dir = outputs / SFM_NAME
@@ -265,7 +283,7 @@ def _finish(
         "seconds": run.seconds,
         "seconds_when_built": run.built,
         "skipped": run.skipped,
-        "pycolmap_log": log_file.name if log_file else None,
+        **_logs_built_with(run),
     }
     n_ex = summary["pairs"]["exhaustive"]
     summary["pairs"]["fraction_of_exhaustive"] = (
@@ -301,17 +319,51 @@ def _finish(
     return sfm_dir
 
 
-def start_colmap_log(outputs: Path) -> Path | None:
-    """Send pycolmap's (glog) log to ``outputs/pycolmap-<time>.<pid>``; returns that file.
+class ColmapLog:
+    """pycolmap's (glog) log, ``outputs/pycolmap-<time>.<pid>``, started by the first stage
+    that runs pycolmap.
 
-    glog appends the time and process id to the prefix; the file appears with
-    pycolmap's first message.
+    glog opens the file with the first message, so a run that skips every
+    pycolmap stage writes no log (no-op reruns leave none behind); each stage
+    that runs records in its info the log it wrote to.
     """
-    before = set(outputs.glob(LOG_PREFIX + "*"))
-    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(outputs / LOG_PREFIX))
-    pycolmap.logging.info(f"megaloc-sfm writing to {outputs}")
-    new = sorted(set(outputs.glob(LOG_PREFIX + "*")) - before, key=lambda p: p.stat().st_mtime)
-    return new[-1] if new else None
+
+    def __init__(self, outputs: Path) -> None:
+        self.outputs = outputs
+        self.before = set(outputs.glob(LOG_PREFIX + "*"))
+        self.started = False
+        # pycolmap's own messages, if any, go there too
+        pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(outputs / LOG_PREFIX))
+
+    def wrap(self, body: Callable[[], dict[str, Any]]) -> Callable[[], dict[str, Any]]:
+        """``body``, run with the log started, its info naming the log (``LOG_INFO``)."""
+
+        def logged() -> dict[str, Any]:
+            if not self.started:
+                self.started = True
+                pycolmap.logging.info(f"megaloc-sfm writing to {self.outputs}")
+            info = body()
+            return {**info, LOG_INFO: self.name()}
+
+        return logged
+
+    def name(self) -> str | None:
+        """The log's file name: the newest one this run made, else this process's newest
+        (glog keeps its file when the destination is set to the same prefix again)."""
+        found = set(self.outputs.glob(LOG_PREFIX + "*")) - self.before
+        found = found or set(self.outputs.glob(f"{LOG_PREFIX}*.{os.getpid()}"))
+        return max(p.name for p in found) if found else None
+
+
+def _logs_built_with(run: Runner) -> dict[str, Any]:
+    """summary.json's logs: ``pycolmap_logs`` (stage -> the log of the run that built it)
+    and ``pycolmap_log``, the log of the run that built the model (else the newest stage)."""
+    logs = {
+        stage: run.state.data.get(stage, {}).get("info", {}).get(LOG_INFO)
+        for stage in COLMAP_STAGES
+    }
+    built = [logs[s] for s in reversed(COLMAP_STAGES) if logs[s]]
+    return {"pycolmap_log": built[0] if built else None, "pycolmap_logs": logs}
 
 
 def _plot(rec: pycolmap.Reconstruction, path: Path) -> str | None:

@@ -54,26 +54,29 @@ def check_names(names: Sequence[str], where: str) -> None:
     offending name.
     """
     spaced = [n for n in names if any(c.isspace() for c in n)]
+    hashed = [n for n in names if n.startswith("#")]
+    undecodable = [n for n in names if not _is_utf8(n)]
+    problems = []  # every kind in one message: one rename round, not one per kind
     if spaced:
-        raise ImageListError(
+        problems.append(
             f"{len(spaced)} image name(s) in {where} contain whitespace, which hloc and COLMAP "
             f"pairs files cannot hold: {_show(spaced)}. Rename these files (e.g. replace spaces "
             "with '_') or leave them out with --image-list."
         )
-    hashed = [n for n in names if n.startswith("#")]
     if hashed:
-        raise ImageListError(
+        problems.append(
             f"{len(hashed)} image name(s) in {where} start with '#', which COLMAP and hloc read "
             f"as a comment line in pairs files: {_show(hashed)}. Rename them or move them into "
             "a sub-folder, or leave them out with --image-list."
         )
-    undecodable = [n for n in names if not _is_utf8(n)]
     if undecodable:
-        raise ImageListError(
+        problems.append(
             f"{len(undecodable)} image name(s) in {where} are not valid UTF-8 (file names in "
             f"another encoding): {_show(undecodable)}. Rename them (e.g. with convmv) or leave "
             "them out with --image-list."
         )
+    if problems:
+        raise ImageListError(" Also: ".join(problems))
 
 
 def _is_utf8(name: str) -> bool:

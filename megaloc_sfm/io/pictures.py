@@ -69,3 +69,27 @@ def record_pictures(folder: Path, paths: Sequence[Path]) -> None:
     rels = [Path(os.path.relpath(p, folder)).as_posix() for p in paths]
     with open(folder / MANIFEST, "a") as f:
         f.writelines(f"{r}\n" for r in rels if not r.startswith("../"))
+
+
+def check_no_foreign_pictures(folder: Path, option: str) -> None:
+    """Refuse a picture ``folder`` holding files that no earlier run recorded (overwrite guard).
+
+    A run replaces its own recorded pictures; anything else in the folder might be
+    overwritten by a picture of the same name, so it needs ``--overwrite``.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return
+    manifest = folder / MANIFEST
+    ours = set(manifest.read_text().splitlines()) if manifest.is_file() else set()
+    foreign = sorted(
+        p.relative_to(folder).as_posix()
+        for p in folder.rglob("*")
+        if p.is_file() and p != manifest and p.relative_to(folder).as_posix() not in ours
+    )
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (" ..." if len(foreign) > 3 else "")
+        raise PictureFolderError(
+            f"{option} {folder} holds {len(foreign)} file(s) that no megaloc run wrote ({shown}); "
+            "pass --overwrite to draw over them, or choose an empty or new folder"
+        )

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ..errors import UserError
+
 
 @dataclass
 class LossOutput:
@@ -27,7 +29,13 @@ class MultiSimilarity(nn.Module):
         self, alpha: float = 1.0, beta: float = 50.0, base: float = 0.0, epsilon: float = 0.1
     ) -> None:
         super().__init__()
-        from pytorch_metric_learning import losses, miners
+        try:
+            from pytorch_metric_learning import losses, miners
+        except ImportError as err:
+            raise UserError(
+                "megaloc-train needs pytorch-metric-learning: pip install 'megaloc_sfm[train]' "
+                "(or pip install pytorch-metric-learning)"
+            ) from err
 
         self.loss = losses.MultiSimilarityLoss(alpha=alpha, beta=beta, base=base)
         self.miner = miners.MultiSimilarityMiner(epsilon=epsilon)

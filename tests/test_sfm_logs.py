@@ -1,0 +1,116 @@
+"""What megaloc-sfm logs: pycolmap's log files across reruns, and the outputs folders it skips."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import pycolmap
+import pytest
+from conftest import PYCOLMAP_THREADS, copy_images
+
+from megaloc_sfm.cli import sfm as sfm_cli
+from megaloc_sfm.colmap.sfm import scan_images
+from megaloc_sfm.io.images import ImageListError
+
+NAMES = [
+    "02928139_3448003521.jpg",
+    "10265353_3838484249.jpg",
+    "71295362_4051449754.jpg",
+    "93341989_396310999.jpg",
+]
+
+
+def _run(images: Path, out: Path, *extra: str) -> int:
+    """Exhaustive pairs, SIFT at 640 px; registration thresholds that take all 4 photos in."""
+    thresholds = out.parent / "thresholds.yaml"
+    thresholds.write_text(
+        "mapping:\n  incremental:\n    mapper:\n"
+        "      abs_pose_min_num_inliers: 15\n      abs_pose_min_inlier_ratio: 0.1\n"
+    )
+    argv = ["--images", str(images), "--outputs", str(out), "--config", str(thresholds)]
+    argv += ["--retrieval", "exhaustive", "--max-image-size", "640", "--threads", PYCOLMAP_THREADS]
+    return sfm_cli.main([*argv, *extra])
+
+
+def _logs(out: Path) -> set[str]:
+    return {p.name for p in out.glob("pycolmap-*")}
+
+
+def _summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def _log_elsewhere(folder: Path) -> None:
+    """What other pycolmap work in this process may do: send glog's log to another folder
+    (a new one each time: glog cannot reopen a file name of the same second)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(folder / "glog-"))
+    pycolmap.logging.info("some other pycolmap work")
+
+
+def test_reruns_keep_the_log_each_stage_was_built_with(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A rerun that skips every stage writes no pycolmap log, and summary.json still names
+    the log of the run that built the model; a rerun of mapping alone adds one log, named
+    for mapping only."""
+    images = copy_images(tmp_path / "photos", {n: f"sacre_coeur/{n}" for n in NAMES})
+    out = tmp_path / "out"
+    assert _run(images, out) == 0, capsys.readouterr().err
+    (first,) = _logs(out)
+    assert "Feature extraction" in (out / first).read_text()
+    assert _summary(out)["pycolmap_log"] == first
+
+    _log_elsewhere(tmp_path / "other1")  # so that a new log in out would get a new file
+    assert _run(images, out) == 0
+    s = _summary(out)
+    assert s["skipped"] == ["pairs", "features", "matching", "mapping"]
+    assert _logs(out) == {first}, "a rerun that did nothing left a pycolmap log"
+    assert s["pycolmap_log"] == first
+    built = {"features": first, "matching": first, "mapping": first}
+    assert s["pycolmap_logs"] == built
+
+    _log_elsewhere(tmp_path / "other2")
+    assert _run(images, out, "--set", "mapping.seed=1") == 0
+    s = _summary(out)
+    assert s["skipped"] == ["pairs", "features", "matching"]
+    (second,) = _logs(out) - {first}
+    assert s["pycolmap_logs"] == {**built, "mapping": second}
+    assert s["pycolmap_log"] == second  # the run that built the model
+    text = (out / second).read_text()
+    assert "Loading database" in text and "Feature extraction" not in text
+
+
+def test_scan_names_the_outputs_folders_it_leaves_out(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The log names the outputs folders found inside --images, not --outputs elsewhere."""
+    images = copy_images(tmp_path / "photos", {n: f"sacre_coeur/{n}" for n in NAMES[:2]})
+    old = images / "old_run"  # an earlier run's outputs folder: it holds a stages.json
+    old.mkdir()
+    (old / "stages.json").write_text("{}")
+    (old / "sfm-topdown.png").write_bytes((images / NAMES[0]).read_bytes())
+    elsewhere = tmp_path / "elsewhere"
+    with caplog.at_level(logging.INFO, logger="megaloc_sfm.colmap.sfm"):
+        assert scan_images(images, elsewhere) == NAMES[:2]
+    (message,) = [r.getMessage() for r in caplog.records if "out of the images" in r.getMessage()]
+    assert f"outputs folder(s) {old} out of the images: old_run/sfm-topdown.png" in message
+    assert str(elsewhere) not in message
+
+    # --outputs inside --images: both it and the earlier run's folder are named
+    mine = images / "mine"
+    mine.mkdir()
+    (mine / "sfm-topdown.png").write_bytes((images / NAMES[0]).read_bytes())
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="megaloc_sfm.colmap.sfm"):
+        assert scan_images(images, mine) == NAMES[:2]
+    (message,) = [r.getMessage() for r in caplog.records if "out of the images" in r.getMessage()]
+    assert f"leaving 2 file(s) in megaloc-sfm outputs folder(s) {mine}, {old} out of" in message
+
+    # nothing but outputs: the error names the folder, not --outputs
+    only = copy_images(tmp_path / "only", {"run/a.jpg": f"sacre_coeur/{NAMES[0]}"})
+    (only / "run" / "stages.json").write_text("{}")
+    with pytest.raises(ImageListError, match=rf"outputs folder \({only / 'run'}\)"):
+        scan_images(only, elsewhere)
