@@ -2,8 +2,8 @@
 
 For each size N (default 10k, 20k, 50k, 100k) on synthetic unit-norm 8448-d
 descriptors written in hloc's HDF5 layout, every measurement runs in its own
-process (so each peak RSS, ``ru_maxrss``, belongs to that measurement alone
-and includes the Python + torch baseline, about 0.3 GB):
+process (so each peak RSS, the process's own ``VmHWM``, belongs to that
+measurement alone and includes the Python + torch baseline, about 0.3 GB):
 
 - ``product``: the bare float32 similarity product ``X @ X.T`` in blocks with
   no top-k (the compute floor; descriptors generated in memory, no file I/O);
@@ -109,10 +109,27 @@ def child(kind: str, n: int, h5: str, out: str, extra: list[str], device: str = 
         argv += ["--device", device]
         res["rc"] = main(argv)
         res["s"] = time.perf_counter() - t
-    res["peak_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    res["peak_gb"] = own_peak_gb()
     if dev.type == "cuda":
         res["gpu_peak_gb"] = torch.cuda.max_memory_allocated(dev) / 2**30
     return res
+
+
+def own_peak_gb() -> float:
+    """This process's peak resident memory (GB), its own only.
+
+    ``ru_maxrss`` would not do: Linux carries the parent's resident size at fork into
+    the child's ``ru_maxrss`` across exec, so a child started by a parent that had
+    held the descriptors would report the parent's peak. ``VmHWM`` belongs to the
+    process's own address space (fallback: ``ru_maxrss``, where /proc is absent).
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 2**20  # kB
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
 def spawn(
@@ -281,6 +298,8 @@ def main() -> None:
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs")
     rows = []
+    if args.workdir is not None:
+        args.workdir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=args.workdir) as tmp:
         for n in args.sizes:
             rows.append(bench(n, Path(tmp), args))

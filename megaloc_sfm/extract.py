@@ -55,13 +55,13 @@ from .extract_io import (
     HINT,
     DescriptorWriter,
     check_compatible,
-    fold_left_journal,
     journal_dir,
     precheck,
     release_inherited_locks,
     shard_path,
 )
-from .io.h5 import DescriptorFileError, list_names, read_attrs, read_fingerprints
+from .extract_plan import fold_left_journal, pending, plan
+from .io.h5 import list_names, read_attrs, read_fingerprints
 from .io.images import ImageReadError, list_images, read_image
 
 __all__ = [
@@ -209,7 +209,7 @@ def run(
         writer.close()
         raise
     report = ExtractReport(output=out)
-    report.changed, report.skipped, todo = _plan(names, done, recorded, current)
+    report.changed, report.skipped, todo = plan(names, done, recorded, current)
     if report.skipped:
         logger.info("%d image(s) already in %s are skipped", len(report.skipped), out)
     if report.changed:
@@ -226,54 +226,6 @@ def run(
         writer.close()
     _summary(report, len(names))
     return report
-
-
-def _plan(
-    names: Sequence[str],
-    done: set[str],
-    recorded: Mapping[str, tuple[int, int]],
-    current: Mapping[str, tuple[int, int]],
-) -> tuple[list[str], list[str], list[str]]:
-    """``(changed, skipped, todo)``: names whose file changed, names done, names to extract.
-
-    A name without a recorded fingerprint (older files) counts as unchanged.
-    """
-    changed = [n for n in names if n in done and recorded.get(n, current[n]) != current[n]]
-    redo = set(changed)
-    skipped = [n for n in names if n in done and n not in redo]
-    todo = [n for n in names if n not in done or n in redo]
-    return changed, skipped, todo
-
-
-def pending(
-    output: str | Path,
-    image_dir: str | Path,
-    names: Sequence[str],
-    merged: str | Path | None = None,
-    current: Mapping[str, tuple[int, int]] | None = None,
-) -> list[str]:
-    """The ``names`` that a run into ``output`` would extract: missing, or changed since.
-
-    Read without the model or a lock (files written meanwhile are not seen); a journal
-    left by an interrupted run, or a file that cannot be read, gives every name. With
-    ``merged`` (a torchrun rank's earlier merged file), its names count as done too.
-    ``current``: the images' fingerprints when the caller has them (else read here).
-    """
-    output, image_dir = Path(output), Path(image_dir)
-    files = [f for f in (Path(merged) if merged else None, output) if f is not None and f.is_file()]
-    if not files or journal_dir(output).exists():
-        return list(names)
-    done: set[str] = set()
-    recorded: dict[str, tuple[int, int]] = {}
-    try:
-        for f in files:  # the output's entries last: they are the newer
-            done |= set(list_names(f))
-            recorded.update(read_fingerprints(f))
-    except DescriptorFileError:
-        return list(names)  # the writer reports it
-    if current is None:
-        current = {n: fingerprint(image_dir / n) for n in names}
-    return _plan(names, done, recorded, current)[2]
 
 
 def _nothing_to_do(

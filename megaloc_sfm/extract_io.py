@@ -391,24 +391,3 @@ def precheck(output: Path, attrs: dict[str, Any], hint: str = HINT) -> None:
             return
         if isinstance(old, dict):
             check_compatible(output, old, attrs, hint)
-
-
-def fold_left_journal(output: Path) -> None:
-    """Fold what an interrupted run journaled into ``output``, without the model.
-
-    The journal's own ``meta.json`` (the interrupted run's attributes) is used, so the
-    file is what that run would have made; a journal without readable meta is left
-    to :class:`DescriptorWriter` (which redoes it). A live writer's lock raises
-    FileBusyError.
-    """
-    meta = journal_dir(output) / "meta.json"
-    try:
-        attrs = json.loads(meta.read_text())
-    except (OSError, ValueError):
-        return
-    if not isinstance(attrs, dict):
-        return
-    writer = DescriptorWriter(output, attrs)
-    writer.open()
-    writer.close()
-    logger.info("folded the journal an interrupted run left into %s", output)

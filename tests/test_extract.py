@@ -303,10 +303,11 @@ def test_changed_image_is_extracted_again(
     os.utime(d / "02.jpg", ns=(1, 10**18))
     assert run(conf, d, out, model=fill_rule_model, weights_info=info).changed == ["02.jpg"]
     assert run(conf, d, out, model=fill_rule_model, weights_info=info).extracted == []
-    # an entry written without a fingerprint (older files) counts as unchanged
+    # entries of a file written without fingerprints (older files) count as unchanged
     with h5py.File(out, "a") as fd:
-        for k in ("source_size", "source_mtime_ns"):
-            del fd["02.jpg"].attrs[k]
+        for n in ("01.jpg", "02.jpg"):
+            for k in ("source_size", "source_mtime_ns"):
+                del fd[n].attrs[k]
     shutil.copy(data_dir / "corridor/ref/0000051.jpg", d / "02.jpg")
     last = run(conf, d, out, model=fill_rule_model, weights_info=info)
     assert last.extracted == [] and sorted(last.skipped) == ["01.jpg", "02.jpg"]

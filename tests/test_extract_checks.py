@@ -129,3 +129,40 @@ def test_conf_and_resize_max_together_are_refused(tmp_path: Path, data_dir: Path
     assert pairs_cli(argv) == 1
     assert "--conf megaloc-max300" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_entries_another_tool_appended_are_described_again(
+    tmp_path: Path, fill_rule_model, fill_rule_weights: Path, caplog
+) -> None:
+    """hloc's extract_features appends to a file of the same name, without our fingerprints."""
+    import logging
+
+    import h5py
+    import numpy as np
+    from conftest import copy_images
+
+    from megaloc_sfm.extract import run
+    from megaloc_sfm.io.h5 import read_descriptors, read_fingerprints
+    from megaloc_sfm.weights import resolve_weights
+
+    sources = {"a.jpg": "lund/images/01.jpg", "b.jpg": "lund/images/02.jpg"}
+    images = copy_images(tmp_path / "img", sources)
+    conf = {**get_conf("megaloc-max168"), "num_workers": 0}
+    info = resolve_weights(fill_rule_weights)
+    out = tmp_path / "global-feats-megaloc.h5"
+    run(conf, images, out, model=fill_rule_model, weights_info=info, image_list=["a.jpg"])
+    ours = read_descriptors(out)[1]
+    run(conf, images, out, model=fill_rule_model, weights_info=info)
+    expected = read_descriptors(out)[1]
+    with h5py.File(out, "a") as fd:  # as hloc writes: float16, no source fingerprint
+        del fd["b.jpg"]
+        fd.create_group("b.jpg").create_dataset(
+            "global_descriptor", data=np.ones(8448, np.float16) / 92
+        )
+    with caplog.at_level(logging.WARNING, logger="megaloc_sfm.extract_plan"):
+        report = run(conf, images, out, model=fill_rule_model, weights_info=info)
+    assert report.changed == ["b.jpg"] and report.extracted == ["b.jpg"]
+    assert "written by another tool" in caplog.text and "b.jpg" in caplog.text
+    assert set(read_fingerprints(out)) == {"a.jpg", "b.jpg"}
+    np.testing.assert_allclose(read_descriptors(out)[1], expected, atol=1e-6)
+    assert np.array_equal(read_descriptors(out, ["a.jpg"])[1], ours)

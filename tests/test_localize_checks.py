@@ -177,3 +177,39 @@ def test_evaluation_counts_only_the_queries(
     assert localize_cli.main([*argv, "--overwrite"]) == 1
     err = capsys.readouterr().err
     assert "cannot read the query names from" in err and "Traceback" not in err
+
+
+def test_query_paths_are_read_as_hloc_reads_them(tmp_path: Path) -> None:
+    """A query list pattern reads every list it matches (hloc's parse_image_lists); a path
+    that is none of folder, image or list is refused, not taken as a folder."""
+    from PIL import Image
+
+    from megaloc_sfm.colmap.queries import QueryListError, find_queries
+    from megaloc_sfm.io.images import ImageListError, list_images
+    from megaloc_sfm.io.pairs import PairsFileError, read_image_list
+
+    qdir = tmp_path / "imgs"
+    qdir.mkdir()
+    with Image.open(PHOTO) as im:
+        w, h = im.size
+    for name, part in (("a.jpg", "day"), ("b.jpg", "night")):
+        shutil.copy(PHOTO, qdir / name)
+        line = f"{name} SIMPLE_RADIAL {w} {h} 900 {w / 2} {h / 2} 0\n"
+        (qdir / f"{part}_queries_with_intrinsics.txt").write_text(line)
+    pattern = qdir / "*_queries_with_intrinsics.txt"
+    folder, names, cams = find_queries(pattern)
+    assert folder == qdir and names == ["a.jpg", "b.jpg"] and set(cams) == {"a.jpg", "b.jpg"}
+    assert cams["b.jpg"].width == w and cams["b.jpg"].model == "SIMPLE_RADIAL"
+    with pytest.raises(QueryListError, match=r"NO_SUCH\.txt not found: give a folder"):
+        find_queries(qdir / "NO_SUCH.txt", qdir)  # was: every image of qdir, silently
+    with pytest.raises(QueryListError, match="--query-images goes with a query list only"):
+        find_queries(qdir, tmp_path)
+    with pytest.raises(PairsFileError, match="no query list matches"):
+        find_queries(qdir / "*_nothing.txt")
+    # the same files as image lists: the first token of 'name MODEL W H params...' lines
+    assert list_images(qdir, qdir / "day_queries_with_intrinsics.txt") == ["a.jpg"]
+    assert sorted(list_images(qdir, pattern)) == ["a.jpg", "b.jpg"]
+    assert read_image_list(pattern) == ["a.jpg", "b.jpg"]
+    (qdir / "spaced.txt").write_text("my photo.jpg\n")  # a name with a space stays whole
+    with pytest.raises(ImageListError, match="contain whitespace"):
+        list_images(qdir, qdir / "spaced.txt")

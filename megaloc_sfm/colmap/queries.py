@@ -50,17 +50,34 @@ def find_queries(
     before any work: every named image exists and has the size the list gives.
     """
     from ..io.images import IMAGE_EXTENSIONS, list_images
+    from ..io.pairs import GLOB_CHARS, list_files
 
-    if not queries.is_file():
-        qdir = Path(query_images) if query_images else queries
-        return qdir, list_images(qdir), {}
+    queries = Path(queries)
+    if queries.is_dir():
+        if query_images is not None:
+            raise QueryListError(
+                f"--queries {queries} is a folder of images: --query-images goes with a query "
+                "list only"
+            )
+        return queries, list_images(queries), {}
+    if not queries.is_file() and not GLOB_CHARS & set(queries.name):
+        raise QueryListError(
+            f"--queries {queries} not found: give a folder of images, one image, or an hloc "
+            "query list (a pattern such as queries/*_queries_with_intrinsics.txt reads every "
+            "list it matches, as hloc does)"
+        )
     if queries.suffix.lower() in IMAGE_EXTENSIONS:
         if query_images is not None:
             raise QueryListError(
                 f"--queries {queries} is one image: --query-images goes with a query list only"
             )
         return queries.parent, [queries.name], {}
-    qlist = read_query_list(queries)
+    qlist: dict[str, ListedCamera] = {}
+    for f in list_files(queries, "query list"):
+        for name, cam in read_query_list(f).items():
+            if name in qlist and qlist[name] != cam:
+                raise QueryListError(f"{f} gives {name} other intrinsics than an earlier list")
+            qlist[name] = cam
     qdir = Path(query_images) if query_images else queries.parent
     names = list(qlist)
     list_images(qdir, names)  # checks the listed files exist

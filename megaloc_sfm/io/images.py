@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -116,7 +117,12 @@ def _is_image(name: str) -> bool:
 
 
 def _read_list_file(path: Path) -> list[str]:
-    # any readable path: a regular file, a pipe (``<(ls ...)``, /dev/stdin), a device
+    # any readable path: a regular file, a pipe (``<(ls ...)``, /dev/stdin), a device; or,
+    # as hloc reads lists, a glob pattern over the files of a folder
+    from .pairs import GLOB_CHARS, list_files
+
+    if not path.exists() and GLOB_CHARS & set(path.name):
+        return [n for f in list_files(path) for n in _read_list_file(f)]
     if path.is_dir():
         raise ImageListError(f"the image list {path} is a folder; give a text file of names")
     try:
@@ -132,8 +138,21 @@ def _read_list_file(path: Path) -> list[str]:
     for line in text.splitlines():
         line = line.strip()
         if line and not line.startswith("#"):
-            names.append(line)
+            names.append(_listed_name(line))
     return names
+
+
+_CAMERA_MODEL = re.compile(r"[A-Z][A-Z0-9_]+")
+
+
+def _listed_name(line: str) -> str:
+    """The image name of a list line: the whole line, or its first token when the line is
+    hloc's ``name MODEL W H params...`` (a query list with intrinsics is an image list
+    to hloc too). A name with spaces stays whole, to be refused as such."""
+    parts = line.split()
+    if len(parts) >= 4 and _CAMERA_MODEL.fullmatch(parts[1]):
+        return parts[0]
+    return line
 
 
 def list_images(

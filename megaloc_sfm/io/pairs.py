@@ -85,16 +85,36 @@ def read_pairs(path: str | Path) -> list[tuple[str, str]]:
     return pairs
 
 
-def read_image_list(path: str | Path) -> list[str]:
-    """Names of an hloc image list: the first token per line, in file order, deduplicated."""
+GLOB_CHARS = frozenset("*?[")
+
+
+def list_files(path: str | Path, what: str = "image list") -> list[Path]:
+    """The files a list path stands for, as hloc's ``parse_image_lists`` reads it.
+
+    An existing path is itself; a name with glob characters (``*?[``) is a
+    pattern over the files of its folder (e.g. ``queries/*_queries_with_intrinsics.txt``,
+    the day and night lists), sorted. Raises PairsFileError when nothing matches.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise PairsFileError(f"image list not found: {path}")
+    if path.exists() or not GLOB_CHARS & set(path.name):
+        return [path]
+    found = sorted(p for p in path.parent.glob(path.name) if p.is_file())
+    if not found:
+        raise PairsFileError(f"no {what} matches the pattern {path}")
+    return found
+
+
+def read_image_list(path: str | Path) -> list[str]:
+    """Names of an hloc image list (or of the lists a glob pattern matches): the first token
+    per line, in file order, deduplicated."""
     names: dict[str, None] = {}
-    for line in path.read_text(encoding="utf-8").splitlines():
-        line = line.strip()
-        if line and not line.startswith("#"):
-            names.setdefault(line.split()[0], None)
+    for f in list_files(path):
+        if not f.is_file():
+            raise PairsFileError(f"image list not found: {f}")
+        for line in f.read_text(encoding="utf-8").splitlines():
+            line = line.strip()
+            if line and not line.startswith("#"):
+                names.setdefault(line.split()[0], None)
     if not names:
         raise PairsFileError(f"image list {path} names no image")
     return list(names)
