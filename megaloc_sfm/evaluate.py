@@ -217,7 +217,11 @@ def evaluate(
 
         predictions_dir = Path(predictions_dir)
         check_picture_folder(predictions_dir, [database_dir, query_dir], "--predictions-dir")
-        _output_free(predictions_dir, overwrite, "predictions folder")
+        from .io.pictures import interrupted_leftovers
+
+        # what an interrupted run drew is replaced without --overwrite; anything else is not
+        _output_free(predictions_dir, overwrite or interrupted_leftovers(predictions_dir),
+                     "predictions folder")  # fmt: skip
     db_names = list_images(database_dir)
     q_names = list_images(query_dir)
     dist = float(conf["positive_dist"])
@@ -293,15 +297,15 @@ def evaluate(
         },
     }
     if pconf["num"] > 0:
-        from .viz import save_retrieval_rows
+        from .io.pictures import clear_pictures, finish_pictures, start_pictures
+        from .viz import picture_name, save_retrieval_rows
 
         assert predictions_dir is not None
         order = sel[first[sel] != 0] if pconf["failures_only"] else sel
         chosen = order[: int(pconf["num"])].tolist()
-        from .io.pictures import clear_pictures, record_pictures
-
-        predictions_dir.mkdir(parents=True, exist_ok=True)
         clear_pictures(predictions_dir)  # the pictures an earlier run recorded, nothing else
+        planned = [predictions_dir / picture_name(i, q_names[i]) for i in chosen]
+        start_pictures(predictions_dir, [*planned, predictions_dir / "predictions.tsv"])
         write_predictions(
             predictions_dir / "predictions.tsv", q_names, db_names, indices, scores, positives
         )
@@ -318,8 +322,8 @@ def evaluate(
             k=int(pconf["k"]),
             tile_height=int(pconf["tile_height"]),
         )
-        record_pictures(predictions_dir, drawn)
-        result["predictions"] = {"dir": str(predictions_dir), "pictures": len(chosen)}
+        finish_pictures(predictions_dir)
+        result["predictions"] = {"dir": str(predictions_dir), "pictures": len(drawn)}
     return result
 
 

@@ -49,6 +49,7 @@ from .io.h5 import (
     write_attrs,
     write_entries,
 )
+from .io.space import check_free_space
 
 logger = logging.getLogger(__name__)
 
@@ -306,6 +307,10 @@ class DescriptorWriter:
         if not journals and self.output.exists():
             return 0
         tmp = self.dir / "fold.h5.tmp"
+        # the copy, the journals' entries and HDF5's per-entry overhead (about 3 KB)
+        size = self.output.stat().st_size if self.output.exists() else 0
+        journaled = sum(j.stat().st_size for j in journals)
+        check_free_space(self.dir, size + journaled * 3 // 2, f"folding into {self.output}")
         if self.output.exists():
             shutil.copyfile(self.output, tmp)
             old = read_attrs(self.output)

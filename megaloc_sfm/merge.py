@@ -25,6 +25,7 @@ from .errors import UserError
 from .extract_env import ExtractError, check_output
 from .extract_io import IncompatibleFileError, differences, journal_dir, merge_attrs
 from .io.h5 import DESCRIPTOR_KEY, FINGERPRINT_KEYS, list_names, read_attrs, write_attrs
+from .io.space import check_free_space
 
 logger = logging.getLogger(__name__)
 
@@ -152,7 +153,9 @@ def main(
     merged.pop("shard", None)
 
     output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = output.with_name(output.name + ".merge.tmp")
+    needed = sum(p.stat().st_size for p in inputs)  # at most: duplicates are written once
+    check_free_space(output.parent, needed, f"merging into {output}")
+    tmp = output.with_name(f"{output.name}.merge-{os.getpid()}.tmp")  # its own: runs side by side
     where: dict[str, Path] = {}
     try:
         with h5py.File(tmp, "w") as out:

@@ -387,7 +387,7 @@ def test_predictions_folder_inside_the_photos_is_refused(tmp_path: Path, data_di
 
 
 def test_one_folder_as_queries_and_database_never_retrieves_itself(
-    tmp_path: Path, data_dir: Path, fill_rule_model
+    tmp_path: Path, data_dir: Path, fill_rule_model, monkeypatch
 ) -> None:
     """Lund as both sets: each photo is ranked against the 28 others (no 100% by self-match)."""
     lund = data_dir / "lund" / "images"
@@ -414,6 +414,37 @@ def test_one_folder_as_queries_and_database_never_retrieves_itself(
         hits += rank == "1" and is_pos
     assert res["recall"]["1"] == pytest.approx(100.0 * hits / 29, abs=1e-3)
     assert res["recall"]["1"] < 100.0
+    # a complete predictions folder is not replaced without --overwrite ...
+    again = {"cache_dir": tmp_path / "cache", "model": fill_rule_model, "predictions_dir": preds}
+    with pytest.raises(EvaluationError, match="already exists; pass --overwrite"):
+        evaluate(conf, lund, lund, **again)
+    # ... but what an interrupted run drew is (Ctrl-C after the first picture)
+    import megaloc_sfm.viz as viz_module
+
+    real, calls = viz_module.save_retrieval_row, []
+
+    def interrupted(*args, **kwargs):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(viz_module, "save_retrieval_row", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            evaluate(conf, lund, lund, overwrite=True, **again)
+    assert len(list(preds.glob("*.png"))) == 1
+    assert evaluate(conf, lund, lund, **again)["predictions"]["pictures"] == 2
+    assert len(list(preds.glob("*.png"))) == 2
+    (preds / "mine.txt").write_text("a file of the user's")  # not a leftover: refused again
+    with monkeypatch.context() as m:
+        m.setattr(viz_module, "save_retrieval_row", interrupted)
+        calls.clear()
+        with pytest.raises(KeyboardInterrupt):
+            evaluate(conf, lund, lund, overwrite=True, **again)
+    with pytest.raises(EvaluationError, match="already exists"):
+        evaluate(conf, lund, lund, **again)
+    assert (preds / "mine.txt").read_text() == "a file of the user's"
 
 
 def test_every_help_text_reads_as_written() -> None:

@@ -254,3 +254,33 @@ def test_a_killed_runs_journal_is_folded_without_weights(tmp_path: Path, monkeyp
     got_names, got = read_descriptors(out)
     assert got_names == names
     np.testing.assert_array_equal(got, desc)
+
+
+def test_a_full_disk_is_one_line_before_hdf5_writes(tmp_path: Path, monkeypatch) -> None:
+    """HDF5 floods tracebacks (or segfaults) when the disk fills mid-write: refuse first."""
+    from collections import namedtuple
+
+    from megaloc_sfm.extract_io import DescriptorWriter
+    from megaloc_sfm.io import space
+    from megaloc_sfm.merge import main as merge
+
+    out = tmp_path / "w.h5"
+    attrs = {"model": "megaloc", "preprocessing": "{}"}
+    names = [f"d0/img{i:03d}.jpg" for i in range(3)]
+    w = DescriptorWriter(out, attrs, fold_every=10**6)
+    w.open()
+    w.add(names, np.stack([_expected(x) for x in names]), np.zeros((3, 2)))
+    usage = namedtuple("usage", "total used free")
+    real = space.shutil.disk_usage
+    monkeypatch.setattr(space.shutil, "disk_usage", lambda p: usage(10**9, 10**9, 10_000))
+    with pytest.raises(space.NoSpaceError, match=r"not enough free space in .* folding into"):
+        w.close()
+    assert len(list(journal_dir(out).glob("batch-*.npz"))) == 1  # kept: nothing is lost
+    monkeypatch.setattr(space.shutil, "disk_usage", real)
+    w2 = DescriptorWriter(out, attrs)
+    assert w2.open() == set(names)  # the next run, with room, folds it
+    w2.close()
+    monkeypatch.setattr(space.shutil, "disk_usage", lambda p: usage(10**9, 10**9, 10_000))
+    with pytest.raises(space.NoSpaceError, match="merging into"):
+        merge(None, [out], tmp_path / "m.h5")
+    assert not list(tmp_path.glob("m.h5*"))

@@ -180,7 +180,7 @@ def test_merge_refusals(sharded, tmp_path: Path) -> None:
         fd[name]["global_descriptor"][0] += 0.01
     with pytest.raises(MergeError, match=f"'{name}' is in"):
         merge(None, [s0, dup], target)
-    assert not target.exists() and not target.with_name("m.h5.merge.tmp").exists()
+    assert not target.exists() and not list(tmp_path.glob("m.h5.merge*"))
     # ... unless the entries describe two versions of the image file: the newer one is kept
     changed = read_descriptors(dup, [name])[1][0]
     for shift, want in ((+1, changed), (-1, read_descriptors(s0, [name])[1][0])):

@@ -132,6 +132,27 @@ def test_plot_pair_matrix_png(tmp_path: Path) -> None:
     assert dark > 100 and light > 100
 
 
+def test_a_failed_picture_write_leaves_nothing(tmp_path: Path, monkeypatch) -> None:
+    """A full disk mid-write: no partial PNG at the output (a rerun needs no --overwrite)."""
+    import errno
+
+    from matplotlib.figure import Figure
+
+    def full(self, fname, **kwargs):
+        Path(fname).write_bytes(b"\x89PNG partial")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Figure, "savefig", full)
+    pairs = [("a.jpg", "b.jpg")]
+    with pytest.raises(OSError, match="No space left"):
+        viz.plot_pair_matrix(pairs, tmp_path / "m.png", size_inches=2, dpi=50)
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setattr("PIL.Image.Image.save", lambda self, fp, **kw: full(None, fp))
+    with pytest.raises(OSError, match="No space left"):
+        viz.save_png(np.zeros((4, 4, 3), np.uint8), tmp_path / "r.png")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_visualize_pairs(tmp_path: Path, data_dir: Path) -> None:
     root = data_dir / "sacre_coeur"
     names = sorted(p.name for p in root.glob("*.jpg"))

@@ -19,6 +19,7 @@ from ..errors import UserError
 logger = logging.getLogger(__name__)
 
 MANIFEST = ".megaloc-pictures"
+PARTIAL = ".megaloc-pictures.partial"  # present while a run draws; left by an interrupted one
 
 
 class PictureFolderError(UserError, ValueError):
@@ -85,7 +86,9 @@ def check_no_foreign_pictures(folder: Path, option: str) -> None:
     foreign = sorted(
         p.relative_to(folder).as_posix()
         for p in folder.rglob("*")
-        if p.is_file() and p != manifest and p.relative_to(folder).as_posix() not in ours
+        if p.is_file()
+        and p.name not in (MANIFEST, PARTIAL)
+        and p.relative_to(folder).as_posix() not in ours
     )
     if foreign:
         shown = ", ".join(foreign[:3]) + (" ..." if len(foreign) > 3 else "")
@@ -93,3 +96,29 @@ def check_no_foreign_pictures(folder: Path, option: str) -> None:
             f"{option} {folder} holds {len(foreign)} file(s) that no megaloc run wrote ({shown}); "
             "pass --overwrite to draw over them, or choose an empty or new folder"
         )
+
+
+def start_pictures(folder: Path, planned: Sequence[Path]) -> None:
+    """Before drawing: record the ``planned`` paths and mark the folder as being drawn."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / PARTIAL).touch()
+    record_pictures(folder, planned)
+
+
+def finish_pictures(folder: Path) -> None:
+    """After drawing: the folder is complete."""
+    (Path(folder) / PARTIAL).unlink(missing_ok=True)
+
+
+def interrupted_leftovers(folder: Path) -> bool:
+    """True when ``folder`` holds only what an interrupted run recorded (a rerun may
+    replace it without ``--overwrite``: no file of the user's, and nothing complete)."""
+    folder = Path(folder)
+    if not (folder / PARTIAL).is_file():
+        return False
+    try:
+        check_no_foreign_pictures(folder, "")
+    except PictureFolderError:
+        return False
+    return True
