@@ -176,17 +176,27 @@ def test_writer_replaces_a_name_on_fold(tmp_path: Path) -> None:
         assert dict(fd["a/x.jpg"].attrs) == {"source_size": 7, "source_mtime_ns": 8}
 
 
+ATTRS = {"model": "megaloc", "preprocessing": "{}"}
+NAMES3 = [f"d0/img{i:03d}.jpg" for i in range(3)]
+
+
+def _journaled_writer(out: Path):
+    """An open writer whose journal holds NAMES3, not yet folded."""
+    from megaloc_sfm.extract_io import DescriptorWriter
+
+    w = DescriptorWriter(out, ATTRS, fold_every=10**6)
+    w.open()
+    w.add(NAMES3, np.stack([_expected(x) for x in NAMES3]), np.zeros((3, 2)))
+    return w
+
+
 def test_a_failed_write_keeps_the_journal(tmp_path: Path, monkeypatch) -> None:
     """A disk fault while folding is an error, never "unreadable journal, redone" (data lost)."""
     from megaloc_sfm import extract_io
     from megaloc_sfm.extract_io import DescriptorWriter
 
-    out = tmp_path / "w.h5"
-    attrs = {"model": "megaloc", "preprocessing": "{}"}
-    names = [f"d0/img{i:03d}.jpg" for i in range(3)]
-    w = DescriptorWriter(out, attrs, fold_every=10**6)
-    w.open()
-    w.add(names, np.stack([_expected(x) for x in names]), np.zeros((3, 2)))
+    out, attrs, names = tmp_path / "w.h5", ATTRS, NAMES3
+    w = _journaled_writer(out)
     real = extract_io.write_entries
 
     def disk_full(*args, **kwargs):
@@ -264,12 +274,8 @@ def test_a_full_disk_is_one_line_before_hdf5_writes(tmp_path: Path, monkeypatch)
     from megaloc_sfm.io import space
     from megaloc_sfm.merge import main as merge
 
-    out = tmp_path / "w.h5"
-    attrs = {"model": "megaloc", "preprocessing": "{}"}
-    names = [f"d0/img{i:03d}.jpg" for i in range(3)]
-    w = DescriptorWriter(out, attrs, fold_every=10**6)
-    w.open()
-    w.add(names, np.stack([_expected(x) for x in names]), np.zeros((3, 2)))
+    out, attrs, names = tmp_path / "w.h5", ATTRS, NAMES3
+    w = _journaled_writer(out)
     usage = namedtuple("usage", "total used free")
     real = space.shutil.disk_usage
     monkeypatch.setattr(space.shutil, "disk_usage", lambda p: usage(10**9, 10**9, 10_000))
