@@ -128,3 +128,74 @@ def test_stage_state_keeps_every_file_a_stage_wrote(tmp_path: Path) -> None:
     assert again.owns("pairs", tmp_path / "pairs-exhaustive.txt")
     assert again.owns("pairs", tmp_path / "pairs-sequential.txt")
     assert not again.owns("pairs", tmp_path / "pairs-megaloc.txt")
+
+
+def test_database_size_estimate() -> None:
+    """Per image the features at the cap and a quarter more (keypoints with a second
+    orientation), 152 bytes each; per pair an eighth of the cap as matches, 16 bytes each."""
+    from megaloc_sfm.colmap.features import database_bytes
+
+    per_image = 10240 * (128 + 24) + 4096
+    per_pair = 1024 * 16 + 1024
+    raw = 10 * per_image + 34 * per_pair
+    assert database_bytes(10, 34, 8192, 32768) == raw + raw // 20
+    assert database_bytes(0, 0, 8192, 32768) == 0
+    # fewer matches allowed than an eighth of the features: that many
+    assert database_bytes(0, 1, 8192, 100) == (100 * 16 + 1024) * 21 // 20
+    # the databases of this repository's tests stay under it (a Sacre Coeur run of 10 photos
+    # at 1000 px, 34 pairs: 13.6 MB, with 13309 keypoints in one photo, 8713 on average)
+    assert database_bytes(10, 34, 8192, 32768) > 13_570_048
+
+
+def test_a_full_disk_is_refused_before_sift(
+    small_images: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The report's repro: pycolmap aborted (SIGABRT, a C++ stack trace) when the disk filled
+    during SIFT. The free space is checked first: one line naming the folder and the estimate,
+    and the rerun with room goes on from there."""
+    import shutil
+    from types import SimpleNamespace
+
+    out = tmp_path / "out"
+    real, room = shutil.disk_usage, {"free": 3 * 2**20}
+
+    def little_room(path: str | Path) -> object:
+        usage = real(path)
+        if Path(os.path.realpath(path)).is_relative_to(os.path.realpath(out)):
+            return SimpleNamespace(total=usage.total, used=usage.used, free=room["free"])
+        return usage
+
+    monkeypatch.setattr(shutil, "disk_usage", little_room)
+    assert _run(small_images, out) == 1
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert f"not enough free space in {out} for the COLMAP database database.db" in err, err
+    assert "of 4 images' SIFT (up to 8192 features each) and the matches of 6 pairs" in err
+    assert "about 7.4 MB needed, 3.0 MB free" in err, err  # 1 MB kept free on top
+    assert "--set check_disk_space=false runs anyway" in err
+    assert not (out / "database.db").exists()
+    room["free"] = 10 * 2**20
+    assert _run(small_images, out) == 0
+    assert _summary(out)["skipped"] == ["pairs"]
+
+    # the database that SIFT replaces counts as free space
+    from megaloc_sfm.colmap.features import database_bytes
+    from megaloc_sfm.io.space import MARGIN
+
+    size = sum(p.stat().st_size for p in out.glob("database.db*"))
+    need = database_bytes(4, 6, 2000, 32768) + MARGIN
+    assert need - size > 0
+    room["free"] = need - size + 4096
+    argv = ["--set", "features.extraction.sift.max_num_features=2000"]
+    assert _run(small_images, out, *argv) == 0, capsys.readouterr().err
+    size = sum(p.stat().st_size for p in out.glob("database.db*"))
+    assert database_bytes(4, 6, 1999, 32768) + MARGIN > size
+    room["free"] = 0  # too little even with it
+    argv = ["--set", "features.extraction.sift.max_num_features=1999"]
+    assert _run(small_images, out, *argv) == 1
+    assert "up to 1999 features each" in capsys.readouterr().err
+    # the estimate is an upper bound: the check can be switched off
+    assert _run(small_images, out, *argv, "check_disk_space=false") == 0

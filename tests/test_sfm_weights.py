@@ -199,3 +199,39 @@ def test_localize_keeps_its_descriptors_current(
     assert new != old and new == read_attrs(q_cache)["weights_sha256"]
     registered = reconstruction.registered_names(reconstruction.read_model(reference))
     assert list_names(ref_cache) == registered and len(registered) >= 3
+
+
+def test_localize_replaces_only_the_caches_it_created(
+    reference: Path, small_images: Path, tmp_path: Path, fill_rule_model
+) -> None:
+    """The report's repro: the user's own descriptors of the reference photos (another preset),
+    kept with the model as global-feats-megaloc.h5, were started anew without --overwrite.
+    Now they are refused; with --overwrite the file becomes the command's cache, which later
+    runs start anew as before when made otherwise."""
+    from megaloc_sfm.errors import UserError
+
+    out = tmp_path / "out"
+    shutil.copytree(reference.parent, out)
+    model_dir = out / "sfm"
+    mine = model_dir / "global-feats-megaloc.h5"
+    mine.unlink(missing_ok=True)
+    extract.run("megaloc-max224", small_images, mine, model=fill_rule_model)
+    before = mine.read_bytes()
+    qdir = copy_images(tmp_path / "queries", {"q.jpg": f"sacre_coeur/{QUERY}"})
+    conf = {"num": 2, "descriptors": {"preset": "megaloc-168", "conf": {"num_workers": 0}}}
+    with pytest.raises(UserError, match="was not written by megaloc-localize"):
+        localize.main(
+            conf, model_dir, small_images, qdir, tmp_path / "p.txt", model=fill_rule_model
+        )
+    assert mine.read_bytes() == before
+    localize.main(conf, model_dir, small_images, qdir, tmp_path / "p.txt", model=fill_rule_model,
+                  overwrite=True)  # fmt: skip
+    attrs = read_attrs(mine)
+    assert attrs["created_for"] == "megaloc-localize"
+    assert json.loads(attrs["preprocessing"])["resize"] == 168
+    conf["descriptors"]["preset"] = "megaloc-max224"  # its own cache: started anew
+    localize.main(conf, model_dir, small_images, qdir, tmp_path / "p2.txt", model=fill_rule_model)
+    attrs = read_attrs(mine)
+    assert attrs["created_for"] == "megaloc-localize"
+    assert json.loads(attrs["preprocessing"])["resize_max"] == 224
+    assert not list(tmp_path.rglob("*.megaloc-localize-creating"))

@@ -1,4 +1,8 @@
-"""SIFT features with pycolmap: into a COLMAP database (mapping) or as arrays (queries)."""
+"""SIFT features with pycolmap: into a COLMAP database (mapping) or as arrays (queries).
+
+A database is rebuilt only once its disk is known to hold it (:func:`rebuild_database`);
+queries take the reference run's SIFT settings (:func:`reference_features`).
+"""
 
 from __future__ import annotations
 
@@ -12,7 +16,8 @@ import pycolmap
 
 from ..config import ConfigError
 from ..errors import UserError
-from .options import camera_mode, extraction_options, reader_options
+from ..io.space import check_free_space
+from .options import camera_mode, extraction_options, matching_options, reader_options
 
 logger = logging.getLogger(__name__)
 
@@ -26,6 +31,18 @@ default_conf: dict[str, Any] = {
     "extraction": {},
     "reader": {},  # any pycolmap.ImageReaderOptions key, e.g. {camera_params: "..."}
 }
+
+
+# What a COLMAP database holds, for the free-space check before SIFT (pycolmap aborts the
+# process, a C++ stack trace, when SQLite finds the disk full)
+KEYPOINT_BYTES = 24  # 6 float32 a keypoint: x, y and its affine shape
+DESCRIPTOR_BYTES = 128  # uint8 SIFT
+EXTRA_ORIENTATIONS = 4  # keypoints with a 2nd orientation go past max_num_features: 1/4 more
+IMAGE_ROW_BYTES = 4096  # an image's and its camera's rows
+MATCHED_SHARE = 8  # matches a pair keeps, as a share of the features (1/5 at most, ~1/10 seen)
+MATCH_BYTES = 16  # two uint32 indices, as a match and as a verified (inlier) match
+PAIR_ROW_BYTES = 1024  # a pair's rows: F, E, H, the relative pose
+MARGIN_SHARE = 20  # 5 % on top, for SQLite's pages and journal
 
 
 class FeatureError(UserError):
@@ -43,6 +60,60 @@ def device(name: str, option: str = "features.device") -> pycolmap.Device:
             "wheels are CPU-only): use auto or cpu, or a pycolmap built with CUDA"
         )
     return getattr(pycolmap.Device, key)
+
+
+def database_bytes(num_images: int, num_pairs: int, max_features: int, max_matches: int) -> int:
+    """A generous estimate of the size of a database of ``num_images`` images' SIFT (up to
+    ``max_features`` each) and the matches of ``num_pairs`` pairs (up to ``max_matches``)."""
+    features = max_features + max_features // EXTRA_ORIENTATIONS
+    per_image = features * (KEYPOINT_BYTES + DESCRIPTOR_BYTES) + IMAGE_ROW_BYTES
+    per_pair = min(max_matches, max_features // MATCHED_SHARE) * MATCH_BYTES + PAIR_ROW_BYTES
+    raw = num_images * per_image + num_pairs * per_pair
+    return raw + raw // MARGIN_SHARE
+
+
+def max_matches(matching: Mapping[str, Any]) -> int:
+    """``max_num_matches`` of megaloc-sfm's ``matching`` settings (pycolmap's unless set)."""
+    return int(matching_options(-1, matching.get("matching")).max_num_matches)
+
+
+def check_database_room(
+    conf: Mapping[str, Any], database: Path, num_images: int, num_pairs: int, matches: int
+) -> None:
+    """Refuse (NoSpaceError, one line) a database that its folder's disk cannot hold.
+
+    The files of ``database`` that exist count as free: the rebuild deletes them first.
+    """
+    opts = extraction_options(conf["max_image_size"], conf["num_threads"], conf["extraction"])
+    cap = int(opts.sift.max_num_features)
+    need = database_bytes(num_images, num_pairs, cap, matches)
+    old = [Path(f"{database}{suffix}") for suffix in ("", "-wal", "-shm")]
+    freed = sum(p.stat().st_size for p in old if p.is_file())
+    what = (
+        f"the COLMAP database {database.name} of {num_images} images' SIFT (up to {cap} "
+        f"features each) and the matches of {num_pairs} pairs (an upper estimate; "
+        "--set check_disk_space=false runs anyway)"
+    )
+    check_free_space(database.parent, need - freed, what)
+
+
+def rebuild_database(
+    conf: Mapping[str, Any],
+    image_dir: Path,
+    database: Path,
+    names: Sequence[str],
+    num_pairs: int,
+    matches: int,
+    check_room: bool = True,
+) -> Path:
+    """``database`` made anew with the SIFT of ``names``, once the disk is known to hold it
+    (with the matches of ``num_pairs`` pairs, up to ``matches`` each; ``check_room``: False
+    skips that check)."""
+    if check_room:
+        check_database_room(conf, database, len(names), num_pairs, matches)
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{database}{suffix}").unlink(missing_ok=True)
+    return extract_database(conf, image_dir, database, names)
 
 
 def extract_database(
@@ -150,3 +221,29 @@ def make_extractor(conf: Mapping[str, Any]) -> Any:
     """A reusable pycolmap SIFT extractor for :func:`extract_image`."""
     opts = extraction_options(conf["max_image_size"], conf["num_threads"], conf["extraction"])
     return pycolmap.FeatureExtractor.create(opts, device(conf["device"]))
+
+
+def reference_features(reference: Path, feat: Mapping[str, Any]) -> dict[str, Any]:
+    """The query SIFT settings: the reference megaloc-sfm run's (its config.yaml), ``feat`` on top.
+
+    ``feat["max_image_size"]`` null (or "reference") takes the reference's (1600
+    without a config.yaml); ``feat["extraction"]`` overrides are merged over the
+    reference's own, key by key, so that the user's always win.
+    """
+    from ..config import deep_update, load_yaml
+    from .checks import integer, pycolmap_check
+    from .options import check_options
+
+    out = dict(feat)
+    cfg = reference.parent / "config.yaml"
+    ref = load_yaml(cfg).get("features", {}) if cfg.is_file() else {}
+    ref = ref if isinstance(ref, Mapping) else {}
+    if out.get("max_image_size") in (None, "reference"):
+        size = ref.get("max_image_size", 1600)
+        out["max_image_size"] = integer(size, f"features.max_image_size in {cfg}", -1)
+    ref_ext = ref.get("extraction") or {}
+    check_options(pycolmap.FeatureExtractionOptions, ref_ext, f"features.extraction in {cfg}")
+    out["extraction"] = deep_update(ref_ext, out.get("extraction") or {})
+    opts = extraction_options(out["max_image_size"], out["num_threads"], out["extraction"])
+    pycolmap_check(opts, "features.extraction (over the reference's)")
+    return out

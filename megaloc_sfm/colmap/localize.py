@@ -7,6 +7,7 @@ reference tracks, then pycolmap's LO-RANSAC absolute pose and its refinement.
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -17,10 +18,11 @@ import pycolmap
 import torch
 from tqdm import tqdm
 
-from ..config import deep_update, merge_conf
+from ..config import merge_conf
 from ..errors import UserError
 from . import features
 from .checks import boolean, groups, integer, number, writable_file
+from .folder_lock import reading_outputs
 from .localize_descriptors import REF_DESCRIPTORS, describe_both
 from .matching import match_sift
 from .queries import QueryCamera, camera_for_query, find_queries
@@ -84,6 +86,56 @@ def check_free(paths: Sequence[Path]) -> None:
             raise OutputExistsError(
                 f"{path} exists; pass --overwrite to replace it or choose another --output"
             )
+
+
+def check_outputs_free(output: Path) -> None:
+    """Refuse the poses file and its log when either exists, but for a log of this command
+    without its poses: what a run cut short leaves (see :func:`write_outputs`), replaced."""
+    log = log_path(output)
+    check_free([output])
+    if log.exists() and not _own_log(log):
+        check_free([log])
+    if log.exists():
+        logger.info("%s is the log of a run cut short (no %s): it is replaced", log, output.name)
+
+
+def _own_log(path: Path) -> bool:
+    """Whether ``path`` is a log that megaloc-localize wrote (its summary and queries)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    summary = data.get("summary") if isinstance(data, dict) else None
+    return (
+        isinstance(summary, dict)
+        and "conf_key" in summary
+        and isinstance(data.get("queries"), dict)
+    )
+
+
+def write_outputs(output: Path, poses: Mapping[str, Any], log: Mapping[str, Any]) -> None:
+    """Write the log, then the poses, so that poses never stand beside another run's log.
+
+    Both go to temporary files first (``NAME.tmp``, which a killed run's rerun
+    writes over); then an earlier run's poses are removed, the log is renamed
+    into place, and the poses last. A kill at any step leaves the earlier pair,
+    the new pair, or a log without poses, which a rerun replaces without
+    ``--overwrite`` (:func:`check_outputs_free`).
+    """
+    from .pose_eval import write_poses
+
+    log_file = log_path(output)
+    tmp_log = log_file.with_name(log_file.name + ".tmp")
+    tmp_poses = output.with_name(output.name + ".tmp")
+    try:
+        tmp_log.write_text(json.dumps(log, indent=2))
+        write_poses(tmp_poses, poses)
+        output.unlink(missing_ok=True)
+        tmp_log.replace(log_file)
+        tmp_poses.replace(output)
+    finally:
+        tmp_log.unlink(missing_ok=True)
+        tmp_poses.unlink(missing_ok=True)
 
 
 def find_reference_database(reference: Path, database: Path | None = None) -> Path:
@@ -207,19 +259,44 @@ def main(
     Writes ``output`` (``name qw qx qy qz tx ty tz``, world to camera, localized
     queries only) and ``<output stem>_log.json`` (every query: retrieved names,
     inliers, success, intrinsics source). Either existing is refused (before
-    any work) unless ``overwrite``.
+    any work) unless ``overwrite``, but for the log that a run cut short left
+    without its poses (see :func:`write_outputs`). While it reads a megaloc-sfm
+    outputs folder (the model's, or the database's), that folder's lock is held
+    shared: a megaloc-sfm rebuilding it refuses this run, and is refused by it.
     """
-    from .pose_eval import rotmat_to_quat, write_poses
-
     conf = merge_conf(default_conf, conf)
     check_conf(conf, devices=model is None)
     reference, output = Path(reference), Path(output)
     writable_file(output, "--output")
     if not overwrite:
-        check_free([output, log_path(output)])
+        check_outputs_free(output)
+    folders = [reference, reference.parent, *([Path(reference_db).parent] if reference_db else [])]
+    with reading_outputs(folders):
+        _localize(conf, reference, reference_images, queries, output, query_images=query_images,
+                  reference_db=reference_db, weights=weights, model=model,
+                  overwrite=overwrite)  # fmt: skip
+    return output
+
+
+def _localize(
+    conf: Mapping[str, Any],
+    reference: Path,
+    reference_images: Path,
+    queries: Path,
+    output: Path,
+    *,
+    query_images: Path | None,
+    reference_db: Path | None,
+    weights: str | Path | None,
+    model: Any | None,
+    overwrite: bool,
+) -> None:
+    """:func:`main`'s work, once its outputs are known free and its reference locked."""
+    from .pose_eval import rotmat_to_quat
+
     rec = read_model(reference)
     db_path = find_reference_database(reference, reference_db)
-    feat = reference_features(reference, conf["features"])
+    feat = features.reference_features(reference, conf["features"])
     db_names = registered_names(rec)
     if not db_names:
         raise LocalizationError(f"the reference model {reference} has no registered image")
@@ -237,6 +314,7 @@ def main(
         q_cache,
         weights=weights,
         model=model,
+        overwrite=overwrite,
     )
     scores, idx = retrieve(q_desc, db_desc, int(conf["num"]))
 
@@ -276,7 +354,6 @@ def main(
     finally:
         index.close()
 
-    write_poses(output, poses)
     failed = sorted(n for n, e in log.items() if not e["success"])
     summary = {
         "queries": len(qnames),
@@ -285,50 +362,16 @@ def main(
         "fallback": conf["fallback"],
         "reference": str(reference),
         "conf_key": fingerprint(conf),
+        "poses": output.name,
     }
-    _write_json({"summary": summary, "queries": log}, log_path(output))
+    write_outputs(output, poses, {"summary": summary, "queries": log})
     logger.info(
         "localized %d of %d queries; poses in %s", summary["localized"], len(qnames), output
     )
     if failed:
         logger.warning("not localized: %s", ", ".join(failed[:10]))
-    return output
 
 
 def log_path(output: Path) -> Path:
     """``poses.txt`` -> ``poses_log.json``."""
     return output.with_name(output.stem + "_log.json")
-
-
-def reference_features(reference: Path, feat: Mapping[str, Any]) -> dict[str, Any]:
-    """The query SIFT settings: the reference megaloc-sfm run's (its config.yaml), ``feat`` on top.
-
-    ``feat["max_image_size"]`` null (or "reference") takes the reference's (1600
-    without a config.yaml); ``feat["extraction"]`` overrides are merged over the
-    reference's own, key by key, so that the user's always win.
-    """
-    from ..config import load_yaml
-    from .checks import pycolmap_check
-    from .options import check_options, extraction_options
-
-    out = dict(feat)
-    cfg = reference.parent / "config.yaml"
-    ref = load_yaml(cfg).get("features", {}) if cfg.is_file() else {}
-    ref = ref if isinstance(ref, Mapping) else {}
-    if out.get("max_image_size") in (None, "reference"):
-        size = ref.get("max_image_size", 1600)
-        out["max_image_size"] = integer(size, f"features.max_image_size in {cfg}", -1)
-    ref_ext = ref.get("extraction") or {}
-    check_options(pycolmap.FeatureExtractionOptions, ref_ext, f"features.extraction in {cfg}")
-    out["extraction"] = deep_update(ref_ext, out.get("extraction") or {})
-    opts = extraction_options(out["max_image_size"], out["num_threads"], out["extraction"])
-    pycolmap_check(opts, "features.extraction (over the reference's)")
-    return out
-
-
-def _write_json(data: Mapping[str, Any], path: Path) -> None:
-    import json
-
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    tmp.replace(path)

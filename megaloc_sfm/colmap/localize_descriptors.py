@@ -4,10 +4,17 @@ Both caches are completed by megaloc_sfm.extract's own resume logic: an image
 whose file changed (size or mtime) since it was described is described again,
 and a file made with another preset or other weights is never added to. The
 query cache (beside ``--output``) and a reference cache in the model folder are
-this command's own: one made with other settings is started anew. megaloc-sfm's
-``global-feats-megaloc.h5`` beside the model is used only when it matches the
-preset and the weights; otherwise the reference images are described into the
-model folder instead, leaving megaloc-sfm's file as it is.
+kept where this command keeps its own; a file there that it created (its
+``created_for`` attribute says ``megaloc-localize``) is started anew when made
+with other settings. One that it did not create (the user's own) is replaced
+only with ``--overwrite``; without, the run is refused, naming what differs.
+megaloc-sfm's ``global-feats-megaloc.h5`` beside the model is used only when it
+matches the preset and the weights; otherwise the reference images are described
+into the model folder instead, leaving megaloc-sfm's file as it is.
+
+A cache is marked as this command's once it exists; until then a small
+``FILE.megaloc-localize-creating`` file beside it says so (a run killed while
+creating the cache leaves it, and the next run completes and marks the cache).
 """
 
 from __future__ import annotations
@@ -27,10 +34,17 @@ from .weights_id import recorded_weights, weights_identity
 logger = logging.getLogger(__name__)
 
 REF_DESCRIPTORS = "global-feats-megaloc.h5"
+OWNER_ATTR = "created_for"  # the attribute of the caches this command created...
+OWNER = "megaloc-localize"  # ... and its value
+CREATING_SUFFIX = ".megaloc-localize-creating"  # beside a cache being created
 
 
 class DescriptorMismatchError(UserError):
     """Reference and query descriptors that cannot be compared (other weights)."""
+
+
+class ForeignCacheError(UserError):
+    """A descriptor file where a cache is kept that this command did not create."""
 
 
 class LazyModel:
@@ -62,22 +76,72 @@ class Cache:
     own: bool
 
 
-def _fits(path: Path, conf: Mapping[str, Any], ident: str | None) -> bool:
-    """Whether ``path`` (if it exists) was made with ``conf``'s preprocessing and these weights."""
+def _differences(path: Path, conf: Mapping[str, Any], ident: str | None) -> list[str]:
+    """How ``path`` differs from a file of ``conf``'s preprocessing and the weights ``ident``
+    (SHA-256, None: unknown), described; [] when it fits or is missing."""
     if not path.exists():
-        return True
+        return []
     from ..extract_env import file_attrs
     from ..extract_io import differences
     from ..io.h5 import DescriptorFileError, read_attrs
 
     try:
         attrs = read_attrs(path)
-    except DescriptorFileError:
-        return False
+    except DescriptorFileError as err:
+        return [f"not a readable HDF5 file ({err.__cause__ or err})"]
+    why = differences(attrs, file_attrs(conf, None))
     recorded = str(attrs.get("weights_sha256") or "")
     if ident and recorded and ident != recorded:
+        why.append(f"weights: sha256 {recorded[:12]}... in the file, {ident[:12]}... now")
+    return why
+
+
+def _fits(path: Path, conf: Mapping[str, Any], ident: str | None) -> bool:
+    """Whether ``path`` (if it exists) was made with ``conf``'s preprocessing and these weights."""
+    return not _differences(path, conf, ident)
+
+
+def _creating(path: Path) -> Path:
+    """The mark of a cache being created: ``FILE.megaloc-localize-creating``."""
+    return path.with_name(path.name + CREATING_SUFFIX)
+
+
+def created_here(path: Path) -> bool:
+    """Whether this command created the cache ``path`` (its attribute, or the mark of a
+    creation that was cut short)."""
+    from ..io.h5 import DescriptorFileError, read_attrs
+
+    if _creating(path).exists():
+        return True
+    try:
+        return read_attrs(path).get(OWNER_ATTR) == OWNER
+    except DescriptorFileError:
         return False
-    return not differences(attrs, file_attrs(conf, None))
+
+
+def _settle(path: Path) -> None:
+    """Once ``path`` exists: mark it as this command's cache and drop its creation mark.
+
+    A mark without its file stays (a creation cut short before the file was first
+    written: the journal it left is folded into the file by the next run).
+    """
+    import h5py
+
+    if not (_creating(path).exists() and path.is_file()):
+        return
+    with h5py.File(path, "a") as fd:
+        fd.attrs[OWNER_ATTR] = OWNER
+    _creating(path).unlink(missing_ok=True)
+
+
+def _may_replace(path: Path, why: str, overwrite: bool) -> None:
+    """Refuse (one line) to start anew a file this command did not create, unless ``overwrite``."""
+    if overwrite or created_here(path):
+        return
+    raise ForeignCacheError(
+        f"{path} was not written by megaloc-localize and differs from what this run would "
+        f"write ({why}); pass --overwrite to replace it, or move it away"
+    )
 
 
 def _complete(cache: Cache) -> bool:
@@ -121,11 +185,13 @@ def describe_both(
     *,
     weights: str | Path | None = None,
     model: Any | None = None,
+    overwrite: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(reference descriptors [Nd, D], query descriptors [Nq, D])``, from current caches.
 
     The model is loaded once, and only when a cache lacks an image or holds a
-    stale one.
+    stale one. ``overwrite``: replace a file that this command did not create
+    where it keeps a cache, when made with other settings (else ForeignCacheError).
     """
     from ..io.h5 import read_descriptors
 
@@ -138,7 +204,7 @@ def describe_both(
     ]
     net = LazyModel(desc, weights, model)
     for cache in caches:
-        _update(cache, conf, ident, net)
+        _update(cache, conf, ident, net, overwrite)
     got = [recorded_weights(c.path) for c in caches]
     if got[0] and got[1] and got[0] != got[1]:
         raise DescriptorMismatchError(
@@ -151,34 +217,46 @@ def describe_both(
     return db, q
 
 
-def _update(cache: Cache, conf: Mapping[str, Any], ident: str | None, net: LazyModel) -> None:
-    """Bring one cache up to date (its own cache is started anew when made otherwise)."""
+def _update(
+    cache: Cache, conf: Mapping[str, Any], ident: str | None, net: LazyModel, overwrite: bool
+) -> None:
+    """Bring one cache up to date (started anew when made otherwise: see the module notes)."""
     from .. import extract
     from ..extract_io import IncompatibleFileError
 
-    fresh = cache.own and not _fits(cache.path, conf, ident)
-    if fresh:
+    if cache.own:
+        _settle(cache.path)
+    why = _differences(cache.path, conf, ident) if cache.own else []
+    if why:
+        _may_replace(cache.path, "; ".join(why), overwrite)
         logger.info("%s was made with other settings or weights: started anew", cache.path)
     elif _complete(cache):
         return
     model, info = net.get()
 
-    def run(overwrite: bool) -> Any:
-        return extract.run(
-            conf,
-            cache.image_dir,
-            cache.path,
-            image_list=cache.names,
-            model=model,
-            weights_info=info,
-            overwrite=overwrite,
-        )
+    def run(fresh: bool) -> Any:
+        new = fresh or not cache.path.exists()
+        if new and cache.own:
+            _creating(cache.path).write_text(f"{OWNER} is creating {cache.path.name}\n")
+        try:
+            return extract.run(
+                conf,
+                cache.image_dir,
+                cache.path,
+                image_list=cache.names,
+                model=model,
+                weights_info=info,
+                overwrite=fresh,
+            )
+        finally:
+            _settle(cache.path)
 
     try:
-        report = run(fresh)
+        report = run(bool(why))
     except IncompatibleFileError:
-        if not cache.own or fresh:
+        if not cache.own or why:
             raise
+        _may_replace(cache.path, "it holds descriptors of other weights", overwrite)
         logger.info("%s was made with other weights: started anew", cache.path)
         report = run(True)
     if report.failed:

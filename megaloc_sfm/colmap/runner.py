@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import pycolmap
 
 from ..errors import UserError
 from .state import StageState
@@ -16,6 +19,9 @@ logger = logging.getLogger(__name__)
 
 RUN_RECORD = "run"  # the stages.json entry that owns the files of the run as a whole
 HEARTBEAT_S = 60.0  # a stage still running logs so every this many seconds
+LOG_PREFIX = "pycolmap-"
+LOG_INFO = "pycolmap_log"  # a stage's info: the pycolmap log it was built with
+COLMAP_STAGES = ("features", "matching", "mapping")  # the stages that run pycolmap
 
 
 class OutputExistsError(UserError):
@@ -120,3 +126,50 @@ class Runner:
         done_key = final_key() if final_key is not None else key
         self.state.mark(name, done_key, owns=owns, info=info, seconds=self.seconds[name])
         return info
+
+
+class ColmapLog:
+    """pycolmap's (glog) log, ``outputs/pycolmap-<time>.<pid>``, started by the first stage
+    that runs pycolmap.
+
+    glog opens the file with the first message, so a run that skips every
+    pycolmap stage writes no log (no-op reruns leave none behind); each stage
+    that runs records in its info the log it wrote to.
+    """
+
+    def __init__(self, outputs: Path) -> None:
+        self.outputs = outputs
+        self.before = set(outputs.glob(LOG_PREFIX + "*"))
+        self.started = False
+        # pycolmap's own messages, if any, go there too
+        pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(outputs / LOG_PREFIX))
+
+    def wrap(self, body: Callable[[], dict[str, Any]]) -> Callable[[], dict[str, Any]]:
+        """``body``, run with the log started, its info naming the log (``LOG_INFO``)."""
+
+        def logged() -> dict[str, Any]:
+            if not self.started:
+                self.started = True
+                pycolmap.logging.info(f"megaloc-sfm writing to {self.outputs}")
+            info = body()
+            return {**info, LOG_INFO: self.name()}
+
+        return logged
+
+    def name(self) -> str | None:
+        """The log's file name: the newest one this run made, else this process's newest
+        (glog keeps its file when the destination is set to the same prefix again)."""
+        found = set(self.outputs.glob(LOG_PREFIX + "*")) - self.before
+        found = found or set(self.outputs.glob(f"{LOG_PREFIX}*.{os.getpid()}"))
+        return max(p.name for p in found) if found else None
+
+
+def logs_built_with(run: Runner) -> dict[str, Any]:
+    """summary.json's logs: ``pycolmap_logs`` (stage -> the log of the run that built it)
+    and ``pycolmap_log``, the log of the run that built the model (else the newest stage)."""
+    logs = {
+        stage: run.state.data.get(stage, {}).get("info", {}).get(LOG_INFO)
+        for stage in COLMAP_STAGES
+    }
+    built = [logs[s] for s in reversed(COLMAP_STAGES) if logs[s]]
+    return {"pycolmap_log": built[0] if built else None, "pycolmap_logs": logs}

@@ -6,7 +6,8 @@ and whose inputs and settings are unchanged. A stage is recorded as started
 (with the files it writes) before it writes them, so a rerun after an
 interruption redoes it. Files in the folder that no earlier run recorded are
 never replaced unless ``overwrite`` is set; every stage's files are checked
-before anything is written.
+before anything is written. From its first write to its end a run holds the
+folder's lock (:mod:`.folder_lock`): one run per outputs folder.
 """
 
 from __future__ import annotations
@@ -14,7 +15,9 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,8 +27,9 @@ from ..config import merge_conf, save_yaml
 from . import features, matching, reconstruction
 from .checks import writable_folder
 from .descriptors_stage import descriptors_stage, needs_model
+from .folder_lock import LOCK_NAME, hold_outputs
 from .retrieval_stages import megaloc_pairs
-from .runner import RUN_RECORD, OutputExistsError, Runner
+from .runner import RUN_RECORD, ColmapLog, OutputExistsError, Runner, logs_built_with
 from .sfm_conf import RETRIEVALS, check_conf, default_conf, mapping_settings, pairs_name
 from .state import STATE_NAME, file_signature, fingerprint
 from .weights_id import weights_identity
@@ -48,10 +52,8 @@ SFM_NAME = "sfm"
 SUMMARY_NAME = "summary.json"
 CONFIG_NAME = "config.yaml"
 PLOT_NAME = "sfm-topdown.png"
-LOG_PREFIX = "pycolmap-"
 WORK_NAME = "mapper-work"
-LOG_INFO = "pycolmap_log"  # a stage's info: the pycolmap log it was built with
-COLMAP_STAGES = ("features", "matching", "mapping")  # the stages that run pycolmap
+RUN_FILES = (CONFIG_NAME, SUMMARY_NAME, PLOT_NAME)  # the files of the run as a whole
 
 # settings that change how fast a stage runs, not what it writes: no rerun when they change
 _SPEED_ONLY = ("num_threads", "device")
@@ -112,14 +114,14 @@ def _outputs_finder(images: Path, outputs: Path) -> Callable[[str], str | None]:
     out, root = Path(os.path.realpath(outputs)), Path(os.path.realpath(images))
     inside = out != root and out.is_relative_to(root)
     own = [out / PLOT_NAME, out / SFM_NAME, out / WORK_NAME]
-    runs: dict[str, bool] = {}  # sub-folder -> holds a megaloc-sfm run (its stages.json)
+    runs: dict[str, bool] = {}  # sub-folder -> holds a megaloc-sfm run (stages.json, lock)
 
     def run_folder(name: str) -> str | None:
         parts = name.split("/")[:-1]
         for i in range(1, len(parts) + 1):
             sub = "/".join(parts[:i])
             if sub not in runs:
-                runs[sub] = (images / sub / STATE_NAME).is_file()
+                runs[sub] = any((images / sub / f).is_file() for f in (STATE_NAME, LOCK_NAME))
             if runs[sub]:
                 return sub
         return None
@@ -148,37 +150,65 @@ def main(
 ) -> Path:
     """Build a model of ``images`` in ``outputs``; returns ``outputs / "sfm"``.
 
+    Everything is checked before anything is written; then the run holds the
+    folder's lock (:mod:`.folder_lock`) to its end, so that a second run on the
+    same folder is refused instead of rebuilding the database under the first.
+
     Raises:
         MappingError: no model, or fewer than ``min_registered`` images
             registered (everything built so far is kept, summary included).
         WeightsError: MegaLoc weights not found (retrieval ``megaloc`` only).
+        FolderBusyError: another megaloc-sfm writes ``outputs`` (or a
+            megaloc-localize reads its model).
     """
     conf = merge_conf(default_conf, conf)
     check_conf(conf)
     images, outputs = Path(images), Path(outputs)
     writable_folder(outputs, "--outputs")
     names = scan_images(images, outputs, image_list)
-    retrieval = conf["retrieval"]
-    desc_path = outputs / DESCRIPTORS_NAME
-    pairs_path = outputs / pairs_name(conf)
-    database = outputs / DATABASE_NAME
-    sfm_dir = outputs / SFM_NAME
-    work = outputs / WORK_NAME
-    run_files = [outputs / n for n in (CONFIG_NAME, SUMMARY_NAME, PLOT_NAME)]
+    checked = _check(conf, images, outputs, names, weights, model, overwrite)
+    outputs.mkdir(parents=True, exist_ok=True)
+    with hold_outputs(outputs):
+        if checked.run.state.changed():  # a run that just ended wrote the folder: check again
+            logger.info("%s changed while this run checked it: checking again", outputs)
+            checked = _check(conf, images, outputs, names, weights, model, overwrite)
+        return _stages(conf, images, outputs, names, checked, weights, model)
 
-    # every stage's files are checked before anything is written
+
+@dataclass
+class _Checked:
+    """What the checks (which write nothing) found: the stages' record and the weights."""
+
+    run: Runner
+    replaced: list[Path]  # files no run recorded, that --overwrite replaces
+    img_key: list[Any]
+    ident: str | None  # SHA-256 of the weights this run would use (None: unknown)
+    known: dict[str, Any] | None  # the weights' hash note to record
+
+
+def _check(
+    conf: Mapping[str, Any],
+    images: Path,
+    outputs: Path,
+    names: Sequence[str],
+    weights: str | Path | None,
+    model: Any | None,
+    overwrite: bool,
+) -> _Checked:
+    """Every stage's files and the weights, checked before anything is written."""
+    desc_path = outputs / DESCRIPTORS_NAME
     run = Runner(outputs, overwrite)
     plan: dict[str, list[Path]] = {
-        RUN_RECORD: run_files,
-        "descriptors": [desc_path] if retrieval == "megaloc" else [],
-        "pairs": [pairs_path],
-        "features": [database],
-        "mapping": [sfm_dir, work],
+        RUN_RECORD: [outputs / n for n in RUN_FILES],
+        "descriptors": [desc_path] if conf["retrieval"] == "megaloc" else [],
+        "pairs": [outputs / pairs_name(conf)],
+        "features": [outputs / DATABASE_NAME],
+        "mapping": [outputs / SFM_NAME, outputs / WORK_NAME],
     }
     replaced = run.check_foreign(plan)
     img_key = _images_key(images, names)
     ident, known = (None, None)
-    if retrieval == "megaloc":  # missing weights: exit status 2 before anything is written
+    if conf["retrieval"] == "megaloc":  # missing weights: exit status 2 before anything is written
         ident, known = weights_identity(weights, model, run.state.note("weights"))
         stale, desc = desc_path in replaced, conf["descriptors"]
         if (
@@ -190,17 +220,37 @@ def main(
 
             resolve_weights(weights)  # the hub download the stage would start, or WeightsError
             ident, known = weights_identity(weights, None, run.state.note("weights"))
-    outputs.mkdir(parents=True, exist_ok=True)
-    run.state.start(RUN_RECORD, run_files)
-    if known:
-        run.state.set_note("weights", known)
+    return _Checked(run, replaced, img_key, ident, known)
+
+
+def _stages(
+    conf: Mapping[str, Any],
+    images: Path,
+    outputs: Path,
+    names: Sequence[str],
+    checked: _Checked,
+    weights: str | Path | None,
+    model: Any | None,
+) -> Path:
+    """Run (or skip) every stage, the folder locked and checked."""
+    run, retrieval = checked.run, conf["retrieval"]
+    desc_path = outputs / DESCRIPTORS_NAME
+    pairs_path = outputs / pairs_name(conf)
+    database = outputs / DATABASE_NAME
+    sfm_dir = outputs / SFM_NAME
+    work = outputs / WORK_NAME
+    run.state.clear_leftovers()
+    run.state.start(RUN_RECORD, [outputs / n for n in RUN_FILES])
+    if checked.known:
+        run.state.set_note("weights", checked.known)
     save_yaml(conf, outputs / CONFIG_NAME)
     log = ColmapLog(outputs)  # started by the first pycolmap stage that runs, if any
 
     # 1. global descriptors (megaloc retrieval only), keyed on the weights' SHA-256
     if retrieval == "megaloc":
-        descriptors_stage(run, conf["descriptors"], images, names, desc_path, img_key,
-                           ident, desc_path in replaced, weights=weights, model=model)  # fmt: skip
+        descriptors_stage(run, conf["descriptors"], images, names, desc_path, checked.img_key,
+                          checked.ident, desc_path in checked.replaced, weights=weights,
+                          model=model)  # fmt: skip
 
     # 2. pairs
     pair_conf = {k: conf[k] for k in ("retrieval", "num_pairs", "sequential_overlap", "pairs")}
@@ -220,14 +270,16 @@ def main(
 
     pair_info = run.stage("pairs", pairs_key, [pairs_path], make_pairs)
 
-    # 3. SIFT features into the database (a partial one of an interrupted run is redone)
-    feat_key = fingerprint({"f": _settings(conf["features"]), "img": img_key})
+    # 3. SIFT features into the database (a partial one of an interrupted run is redone),
+    # refused first when the disk cannot hold it (pycolmap aborts when it fills)
+    feat_key = fingerprint({"f": _settings(conf["features"]), "img": checked.img_key})
 
     def make_features() -> dict[str, Any]:
         run.state.forget("matching")  # its matches go with the old database
-        for suffix in ("", "-wal", "-shm"):
-            Path(str(database) + suffix).unlink(missing_ok=True)
-        features.extract_database(conf["features"], images, database, names)
+        pairs = int(pair_info.get("pairs") or 0)
+        features.rebuild_database(conf["features"], images, database, names, pairs,
+                                  features.max_matches(conf["matching"]),
+                                  check_room=bool(conf["check_disk_space"]))  # fmt: skip
         return {"images": len(names)}
 
     run.stage("features", feat_key, [database], log.wrap(make_features))
@@ -248,10 +300,10 @@ def main(
     map_key = fingerprint({"m": mapping_settings(conf["mapping"]), "k": match_key})
 
     def make_models() -> dict[str, Any]:
-        _remove_tree(work)  # what an interrupted run left
+        shutil.rmtree(work, ignore_errors=True)  # what an interrupted run left
         models = reconstruction.run_mapping(conf["mapping"], database, images, work)
         counts = reconstruction.save_models(models, sfm_dir)  # none: stale files removed
-        _remove_tree(work)
+        shutil.rmtree(work, ignore_errors=True)
         return {"models": counts}
 
     map_info = run.stage("mapping", map_key, [sfm_dir], log.wrap(make_models), owns=[sfm_dir, work])
@@ -283,7 +335,7 @@ def _finish(
         "seconds": run.seconds,
         "seconds_when_built": run.built,
         "skipped": run.skipped,
-        **_logs_built_with(run),
+        **logs_built_with(run),
     }
     n_ex = summary["pairs"]["exhaustive"]
     summary["pairs"]["fraction_of_exhaustive"] = (
@@ -319,53 +371,6 @@ def _finish(
     return sfm_dir
 
 
-class ColmapLog:
-    """pycolmap's (glog) log, ``outputs/pycolmap-<time>.<pid>``, started by the first stage
-    that runs pycolmap.
-
-    glog opens the file with the first message, so a run that skips every
-    pycolmap stage writes no log (no-op reruns leave none behind); each stage
-    that runs records in its info the log it wrote to.
-    """
-
-    def __init__(self, outputs: Path) -> None:
-        self.outputs = outputs
-        self.before = set(outputs.glob(LOG_PREFIX + "*"))
-        self.started = False
-        # pycolmap's own messages, if any, go there too
-        pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(outputs / LOG_PREFIX))
-
-    def wrap(self, body: Callable[[], dict[str, Any]]) -> Callable[[], dict[str, Any]]:
-        """``body``, run with the log started, its info naming the log (``LOG_INFO``)."""
-
-        def logged() -> dict[str, Any]:
-            if not self.started:
-                self.started = True
-                pycolmap.logging.info(f"megaloc-sfm writing to {self.outputs}")
-            info = body()
-            return {**info, LOG_INFO: self.name()}
-
-        return logged
-
-    def name(self) -> str | None:
-        """The log's file name: the newest one this run made, else this process's newest
-        (glog keeps its file when the destination is set to the same prefix again)."""
-        found = set(self.outputs.glob(LOG_PREFIX + "*")) - self.before
-        found = found or set(self.outputs.glob(f"{LOG_PREFIX}*.{os.getpid()}"))
-        return max(p.name for p in found) if found else None
-
-
-def _logs_built_with(run: Runner) -> dict[str, Any]:
-    """summary.json's logs: ``pycolmap_logs`` (stage -> the log of the run that built it)
-    and ``pycolmap_log``, the log of the run that built the model (else the newest stage)."""
-    logs = {
-        stage: run.state.data.get(stage, {}).get("info", {}).get(LOG_INFO)
-        for stage in COLMAP_STAGES
-    }
-    built = [logs[s] for s in reversed(COLMAP_STAGES) if logs[s]]
-    return {"pycolmap_log": built[0] if built else None, "pycolmap_logs": logs}
-
-
 def _plot(rec: pycolmap.Reconstruction, path: Path) -> str | None:
     try:
         from ..viz import plot_reconstruction_topdown
@@ -383,9 +388,3 @@ def _write_json(data: Mapping[str, Any], path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2))
     tmp.replace(path)
-
-
-def _remove_tree(path: Path) -> None:
-    import shutil
-
-    shutil.rmtree(path, ignore_errors=True)

@@ -9,7 +9,7 @@ import pycolmap
 
 from ..config import ConfigError
 from . import features, matching, reconstruction
-from .checks import groups, integer, pycolmap_check
+from .checks import boolean, groups, integer, pycolmap_check
 from .options import (
     camera_mode,
     extraction_options,
@@ -33,6 +33,7 @@ default_conf: dict[str, Any] = {
     "matching": matching.default_conf,
     "mapping": reconstruction.default_conf,
     "min_registered": 2,
+    "check_disk_space": True,  # refuse SIFT when the disk cannot hold the database's estimate
 }
 
 
@@ -99,6 +100,7 @@ def check_conf(conf: Mapping[str, Any]) -> None:
     integer(conf["num_pairs"], "num_pairs", 1)
     integer(conf["sequential_overlap"], "sequential_overlap", 1)
     integer(conf["min_registered"], "min_registered", 0)
+    boolean(conf["check_disk_space"], "check_disk_space")
     f, m, mp = conf["features"], conf["matching"], conf["mapping"]
     # descriptors and pairs are checked whatever the retrieval; devices only when they are used
     check_retrieval_conf(conf["descriptors"], conf["pairs"], devices=conf["retrieval"] == "megaloc")

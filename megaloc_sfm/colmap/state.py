@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -55,13 +56,26 @@ class StageState:
 
     def __init__(self, folder: Path) -> None:
         self.path = Path(folder) / STATE_NAME
-        self.data: dict[str, dict[str, Any]] = {}
-        if self.path.is_file():
-            try:
-                self.data = json.loads(self.path.read_text())
-            except (OSError, json.JSONDecodeError):
+        self.data: dict[str, dict[str, Any]] = self._read(warn=True)
+
+    def _read(self, warn: bool = False) -> dict[str, dict[str, Any]]:
+        """The record in the file ({} when missing or unreadable)."""
+        if not self.path.is_file():
+            return {}
+        try:
+            data = json.loads(self.path.read_text())
+        except (OSError, ValueError):  # JSONDecodeError, UnicodeDecodeError
+            data = None
+        if not isinstance(data, dict):
+            if warn:
                 logger.warning("ignoring unreadable %s; every stage will rerun", self.path)
-                self.data = {}
+            return {}
+        return data
+
+    def changed(self) -> bool:
+        """Whether the file no longer holds what this record read or wrote last (another
+        run wrote it since)."""
+        return self._read() != self.data
 
     def is_done(self, stage: str, key: str, outputs: Iterable[Path]) -> bool:
         """True when ``stage`` finished with fingerprint ``key`` and its outputs still exist."""
@@ -125,8 +139,17 @@ class StageState:
         if self.data.pop(stage, None) is not None:
             self._write()
 
+    def clear_leftovers(self) -> None:
+        """Remove the temporary files of killed writers (call with the folder locked)."""
+        for tmp in self.path.parent.glob(f"{self.path.name}*.tmp"):
+            tmp.unlink(missing_ok=True)
+
     def _write(self) -> None:
+        """Write the record atomically, through a temporary file of this process's own."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text(json.dumps(self.data, indent=2, sort_keys=True))
-        tmp.replace(self.path)
+        tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
+        try:
+            tmp.write_text(json.dumps(self.data, indent=2, sort_keys=True))
+            tmp.replace(self.path)
+        finally:
+            tmp.unlink(missing_ok=True)
