@@ -131,3 +131,49 @@ def scene(tmp_path: Path):
     names = [f"seq{s}/frame{i:03d}.jpg" for s in (1, 2) for i in range(6)]
     x = unit(len(names))
     return tmp_path, names, x, write_h5(tmp_path / "feats.h5", dict(zip(names, x, strict=True)))
+
+
+SMALL_SFM_NAMES = [
+    "02928139_3448003521.jpg",
+    "10265353_3838484249.jpg",
+    "71295362_4051449754.jpg",
+    "93341989_396310999.jpg",
+]
+"""4 Sacre Coeur photos that register together at 640 px (the small megaloc-sfm runs)."""
+
+
+@pytest.fixture(scope="module")
+def small_images(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder of the :data:`SMALL_SFM_NAMES` photos (a test file may define its own)."""
+    root = tmp_path_factory.mktemp("small_images")
+    return copy_images(root, {n: f"sacre_coeur/{n}" for n in SMALL_SFM_NAMES})
+
+
+def run_small_sfm(images: Path | str, out: Path | str, *extra: str) -> int:
+    """megaloc-sfm with exhaustive pairs, SIFT at 640 px and registration thresholds that
+    take the 4 small photos in; returns the exit status."""
+    from megaloc_sfm.cli import sfm as sfm_cli
+
+    thresholds = Path(out).parent / "thresholds.yaml"
+    thresholds.write_text(
+        "mapping:\n  incremental:\n    mapper:\n"
+        "      abs_pose_min_num_inliers: 15\n      abs_pose_min_inlier_ratio: 0.1\n"
+    )
+    argv = ["--images", str(images), "--outputs", str(out), "--config", str(thresholds)]
+    argv += ["--retrieval", "exhaustive", "--max-image-size", "640", "--threads", PYCOLMAP_THREADS]
+    return sfm_cli.main([*argv, *extra])
+
+
+@pytest.fixture
+def synthetic_reference(tmp_path: Path) -> Path:
+    """A 3-view synthetic model in megaloc-sfm's layout (``sfm/`` beside ``database.db``)."""
+    import pycolmap
+
+    opts = pycolmap.SyntheticDatasetOptions()
+    opts.num_rigs, opts.num_cameras_per_rig, opts.num_frames_per_rig = 1, 1, 3
+    opts.num_points3D = 50
+    with pycolmap.Database.open(tmp_path / "database.db") as db:
+        rec = pycolmap.synthesize_dataset(opts, db)
+    (tmp_path / "sfm").mkdir()
+    rec.write(tmp_path / "sfm")
+    return tmp_path / "sfm"

@@ -12,7 +12,6 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import pycolmap
 import pytest
 
 from megaloc_sfm.cli import localize as localize_cli
@@ -20,19 +19,6 @@ from megaloc_sfm.colmap import pose_eval as pe
 
 ROOT = Path(__file__).resolve().parents[1]
 PHOTO = ROOT / "data" / "sacre_coeur" / "02928139_3448003521.jpg"
-
-
-@pytest.fixture
-def synthetic_reference(tmp_path: Path) -> Path:
-    """A 3-view synthetic model in megaloc-sfm's layout (``sfm/`` beside ``database.db``)."""
-    opts = pycolmap.SyntheticDatasetOptions()
-    opts.num_rigs, opts.num_cameras_per_rig, opts.num_frames_per_rig = 1, 1, 3
-    opts.num_points3D = 50
-    with pycolmap.Database.open(tmp_path / "database.db") as db:
-        rec = pycolmap.synthesize_dataset(opts, db)
-    (tmp_path / "sfm").mkdir()
-    rec.write(tmp_path / "sfm")
-    return tmp_path / "sfm"
 
 
 def _localize(reference: Path, queries: Path, output: Path, *extra: str) -> int:

@@ -28,16 +28,9 @@ LOCK = ".megaloc-sfm.lock"
 
 
 @pytest.fixture
-def reference(tmp_path: Path) -> Path:
-    """A 3-view synthetic model in megaloc-sfm's layout (``sfm/`` beside ``database.db``)."""
-    opts = pycolmap.SyntheticDatasetOptions()
-    opts.num_rigs, opts.num_cameras_per_rig, opts.num_frames_per_rig = 1, 1, 3
-    opts.num_points3D = 50
-    with pycolmap.Database.open(tmp_path / "database.db") as db:
-        rec = pycolmap.synthesize_dataset(opts, db)
-    (tmp_path / "sfm").mkdir()
-    rec.write(tmp_path / "sfm")
-    return tmp_path / "sfm"
+def reference(synthetic_reference: Path) -> Path:
+    """conftest's synthetic 3-view model (``sfm/`` beside ``database.db``)."""
+    return synthetic_reference
 
 
 def _localize(reference: Path, output: Path, *extra: str) -> int:

@@ -8,30 +8,13 @@ from pathlib import Path
 
 import pycolmap
 import pytest
-from conftest import PYCOLMAP_THREADS, copy_images
+from conftest import SMALL_SFM_NAMES, copy_images
+from conftest import run_small_sfm as _run
 
-from megaloc_sfm.cli import sfm as sfm_cli
 from megaloc_sfm.colmap.sfm import scan_images
 from megaloc_sfm.io.images import ImageListError
 
-NAMES = [
-    "02928139_3448003521.jpg",
-    "10265353_3838484249.jpg",
-    "71295362_4051449754.jpg",
-    "93341989_396310999.jpg",
-]
-
-
-def _run(images: Path, out: Path, *extra: str) -> int:
-    """Exhaustive pairs, SIFT at 640 px; registration thresholds that take all 4 photos in."""
-    thresholds = out.parent / "thresholds.yaml"
-    thresholds.write_text(
-        "mapping:\n  incremental:\n    mapper:\n"
-        "      abs_pose_min_num_inliers: 15\n      abs_pose_min_inlier_ratio: 0.1\n"
-    )
-    argv = ["--images", str(images), "--outputs", str(out), "--config", str(thresholds)]
-    argv += ["--retrieval", "exhaustive", "--max-image-size", "640", "--threads", PYCOLMAP_THREADS]
-    return sfm_cli.main([*argv, *extra])
+NAMES = SMALL_SFM_NAMES
 
 
 def _logs(out: Path) -> set[str]:
