@@ -60,7 +60,7 @@ from .extract_io import (
     release_inherited_locks,
     shard_path,
 )
-from .extract_plan import fold_left_journal, pending, plan
+from .extract_plan import fold_left_journal, foreign_entries, pending, plan
 from .io.h5 import list_names, read_attrs, read_fingerprints
 from .io.images import ImageReadError, list_images, read_image
 
@@ -209,7 +209,8 @@ def run(
         writer.close()
         raise
     report = ExtractReport(output=out)
-    report.changed, report.skipped, todo = plan(names, done, recorded, current)
+    foreign = foreign_entries(out, done, recorded)
+    report.changed, report.skipped, todo = plan(names, done, recorded, current, foreign)
     if report.skipped:
         logger.info("%d image(s) already in %s are skipped", len(report.skipped), out)
     if report.changed:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .extract_env import fingerprint
 from .extract_io import DescriptorWriter, journal_dir
-from .io.h5 import DescriptorFileError, list_names, read_fingerprints
+from .io.h5 import DescriptorFileError, list_names, read_attrs, read_dtypes, read_fingerprints
 
 logger = logging.getLogger(__name__)
 
@@ -24,22 +24,14 @@ def plan(
     done: set[str],
     recorded: Mapping[str, tuple[int, int]],
     current: Mapping[str, tuple[int, int]],
+    foreign: set[str] | frozenset[str] = frozenset(),
 ) -> tuple[list[str], list[str], list[str]]:
     """``(changed, skipped, todo)``: names whose file changed, names done, names to extract.
 
-    A name without a recorded fingerprint counts as unchanged in a file that records
-    none (older files), and as changed in one that records them for other names: its
-    entry was written by another tool (hloc's extract_features appends to a file of
-    the same name), with other settings for all we know.
+    A name without a recorded fingerprint (older files) counts as unchanged, unless it
+    is in ``foreign`` (:func:`foreign_entries`: written by another tool), which is
+    described again.
     """
-    foreign = set(recorded) and {n for n in names if n in done and n not in recorded}
-    if foreign:
-        logger.warning(
-            "%d entr(ies) carry no source fingerprint, unlike the others of the file: written "
-            "by another tool (e.g. hloc), they are described again: %s",
-            len(foreign),
-            ", ".join(sorted(foreign)[:5]) + (" ..." if len(foreign) > 5 else ""),
-        )
     changed = [
         n
         for n in names
@@ -49,6 +41,34 @@ def plan(
     skipped = [n for n in names if n in done and n not in redo]
     todo = [n for n in names if n not in done or n in redo]
     return changed, skipped, todo
+
+
+def foreign_entries(
+    path: Path, done: set[str], recorded: Mapping[str, tuple[int, int]]
+) -> set[str]:
+    """Entries of ``path`` that another tool wrote: no source fingerprint, and stored in
+    another dtype than the file says (hloc's extract_features appends float16 entries
+    to a float32 file of the same name). Entries of older megaloc_sfm files, which carry
+    no fingerprint either but have the file's dtype, are not foreign.
+    """
+    lacking = sorted(n for n in done if n not in recorded)
+    if not lacking or not path.is_file():
+        return set()
+    want = str(read_attrs(path).get("dtype") or "")
+    if not want:
+        return set()
+    found = {n: dt for n, dt in read_dtypes(path, lacking).items() if dt != want}
+    if found:
+        logger.warning(
+            "%d entr(ies) of %s are %s without a source fingerprint, unlike the file (%s): "
+            "written by another tool (e.g. hloc), they are described again: %s",
+            len(found),
+            path,
+            "/".join(sorted(set(found.values()))),
+            want,
+            ", ".join(sorted(found)[:5]) + (" ..." if len(found) > 5 else ""),
+        )
+    return set(found)
 
 
 def pending(
@@ -79,7 +99,7 @@ def pending(
         return list(names)  # the writer reports it
     if current is None:
         current = {n: fingerprint(image_dir / n) for n in names}
-    return plan(names, done, recorded, current)[2]
+    return plan(names, done, recorded, current, foreign_entries(output, done, recorded))[2]
 
 
 def fold_left_journal(output: Path) -> None:

@@ -166,3 +166,9 @@ def test_entries_another_tool_appended_are_described_again(
     assert set(read_fingerprints(out)) == {"a.jpg", "b.jpg"}
     np.testing.assert_allclose(read_descriptors(out)[1], expected, atol=1e-6)
     assert np.array_equal(read_descriptors(out, ["a.jpg"])[1], ours)
+    # an entry of an older megaloc_sfm file (the file's dtype, no fingerprint) is kept
+    with h5py.File(out, "a") as fd:
+        for k in ("source_size", "source_mtime_ns"):
+            del fd["a.jpg"].attrs[k]
+    report = run(conf, images, out, model=fill_rule_model, weights_info=info)
+    assert report.extracted == [] and sorted(report.skipped) == ["a.jpg", "b.jpg"]

@@ -196,6 +196,7 @@ def test_query_paths_are_read_as_hloc_reads_them(tmp_path: Path) -> None:
     assert list_images(qdir, qdir / "day_queries_with_intrinsics.txt") == ["a.jpg"]
     assert sorted(list_images(qdir, pattern)) == ["a.jpg", "b.jpg"]
     assert read_image_list(pattern) == ["a.jpg", "b.jpg"]
-    (qdir / "spaced.txt").write_text("my photo.jpg\n")  # a name with a space stays whole
-    with pytest.raises(ImageListError, match="contain whitespace"):
-        list_images(qdir, qdir / "spaced.txt")
+    for line in ("my photo.jpg", "Paris DSC 0001 copy.jpg"):  # names with spaces stay whole
+        (qdir / "spaced.txt").write_text(line + "\n")
+        with pytest.raises(ImageListError, match="contain whitespace"):
+            list_images(qdir, qdir / "spaced.txt")

@@ -177,3 +177,32 @@ def test_pairs_never_replace_descriptors_or_foreign_pictures(scene, tmp_path, ca
     err = capsys.readouterr().err
     assert "no megaloc run wrote (pair_matrix.png)" in err and "--overwrite" in err
     assert (viz / "pair_matrix.png").read_text() == "my own file"
+
+
+def test_picture_folders_tell_a_runs_leftovers_from_the_users_files(tmp_path):
+    from megaloc_sfm.io.pictures import (
+        PictureFolderError,
+        check_no_foreign_pictures,
+        clear_pictures,
+        interrupted_leftovers,
+        start_pictures,
+    )
+
+    folder = tmp_path / "pred"
+    start_pictures(folder, [folder / "0000_a.png", folder / "predictions.tsv"])
+    (folder / "0000_a.png.tmp").write_bytes(b"half a picture")  # killed while writing it
+    (folder / "predictions.tsv.4242.tmp").write_text("half a table")
+    assert interrupted_leftovers(folder)  # the rerun may replace them
+    (folder / "notes.txt").write_text("mine")
+    assert not interrupted_leftovers(folder)
+    with pytest.raises(PictureFolderError, match=r"1 file\(s\) that no megaloc run wrote"):
+        check_no_foreign_pictures(folder, "--x")
+    check_no_foreign_pictures(folder, "--x", ["rows", "pair_matrix.png"])  # cannot be drawn over
+    (folder / "rows").mkdir()
+    (folder / "rows" / "0000_a.png").write_text("mine too")
+    with pytest.raises(PictureFolderError, match=r"rows/0000_a\.png"):
+        check_no_foreign_pictures(folder, "--x", ["rows", "pair_matrix.png"])
+    clear_pictures(folder)
+    assert sorted(p.name for p in folder.iterdir()) == [
+        ".megaloc-pictures.partial", "notes.txt", "rows",
+    ]  # fmt: skip

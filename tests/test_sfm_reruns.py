@@ -122,6 +122,12 @@ def test_database_size_estimate() -> None:
     # the databases of this repository's tests stay under it (a Sacre Coeur run of 10 photos
     # at 1000 px, 34 pairs: 13.6 MB, with 13309 keypoints in one photo, 8713 on average)
     assert database_bytes(10, 34, 8192, 32768) > 13_570_048
+    # small images give fewer features than the cap (4 photos at 400 px: 3.2 MB written)
+    from megaloc_sfm.colmap.features import features_bound
+
+    assert features_bound(8192, 400) == 5120 and features_bound(8192, 100) == 1024
+    assert features_bound(8192, 1600) == features_bound(8192, -1) == 8192
+    assert 3.2 * 2**20 < database_bytes(4, 6, 5120, 32768) < 4.2 * 2**20
 
 
 def test_a_full_disk_is_refused_before_sift(

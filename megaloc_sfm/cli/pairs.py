@@ -251,7 +251,8 @@ def body(args: argparse.Namespace) -> int:
     if args.visualize is not None and not args.overwrite:
         from ..io.pictures import check_no_foreign_pictures
 
-        check_no_foreign_pictures(args.visualize, "--visualize")
+        # the pictures are rows/*.png and pair_matrix.png: other files cannot be drawn over
+        check_no_foreign_pictures(args.visualize, "--visualize", ["rows", "pair_matrix.png"])
     retrieval = int(conf["num"]) > 0  # else sequential pairs only: names, no descriptors
     pool, failed = None, []
     if args.images is not None:

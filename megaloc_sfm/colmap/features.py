@@ -72,6 +72,17 @@ def database_bytes(num_images: int, num_pairs: int, max_features: int, max_match
     return raw + raw // MARGIN_SHARE
 
 
+FEATURES_PER_PIXEL = 0.032  # SIFT keypoints per pixel of a square image of the size, at most
+
+
+def features_bound(cap: int, max_image_size: int | None) -> int:
+    """The features an image can give: ``cap``, or fewer for small images (at most
+    FEATURES_PER_PIXEL times the square of ``max_image_size``; -1 or None: full size)."""
+    if max_image_size is None or int(max_image_size) <= 0:
+        return cap
+    return min(cap, max(1024, int(FEATURES_PER_PIXEL * int(max_image_size) ** 2)))
+
+
 def max_matches(matching: Mapping[str, Any]) -> int:
     """``max_num_matches`` of megaloc-sfm's ``matching`` settings (pycolmap's unless set)."""
     return int(matching_options(-1, matching.get("matching")).max_num_matches)
@@ -86,7 +97,9 @@ def check_database_room(
     """
     opts = extraction_options(conf["max_image_size"], conf["num_threads"], conf["extraction"])
     cap = int(opts.sift.max_num_features)
-    need = database_bytes(num_images, num_pairs, cap, matches)
+    need = database_bytes(
+        num_images, num_pairs, features_bound(cap, conf["max_image_size"]), matches
+    )
     old = [Path(f"{database}{suffix}") for suffix in ("", "-wal", "-shm")]
     freed = sum(p.stat().st_size for p in old if p.is_file())
     what = (

@@ -90,6 +90,14 @@ def read_fingerprints(path: str | Path, key: str = DESCRIPTOR_KEY) -> dict[str, 
     return out
 
 
+def read_dtypes(
+    path: str | Path, names: Iterable[str], key: str = DESCRIPTOR_KEY
+) -> dict[str, str]:
+    """``name -> dtype`` (e.g. ``"float32"``) of the ``key`` dataset of each entry of ``names``."""
+    with _open(Path(path)) as fd:
+        return {n: str(fd[n][key].dtype) for n in names if n in fd and key in fd[n]}
+
+
 def read_descriptors(
     paths: str | Path | Sequence[str | Path],
     names: Iterable[str] | None = None,

@@ -150,9 +150,19 @@ def _listed_name(line: str) -> str:
     hloc's ``name MODEL W H params...`` (a query list with intrinsics is an image list
     to hloc too). A name with spaces stays whole, to be refused as such."""
     parts = line.split()
-    if len(parts) >= 4 and _CAMERA_MODEL.fullmatch(parts[1]):
+    if len(parts) >= 5 and _CAMERA_MODEL.fullmatch(parts[1]) and _numbers(parts[2:]):
         return parts[0]
     return line
+
+
+def _numbers(fields: Sequence[str]) -> bool:
+    """Integer width and height, then numeric camera parameters."""
+    try:
+        int(fields[0]), int(fields[1])
+        [float(f) for f in fields[2:]]
+    except ValueError:
+        return False
+    return True
 
 
 def list_images(

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -57,6 +58,9 @@ def clear_pictures(folder: Path) -> int:
         if path.is_file():
             path.unlink()
             gone += 1
+        for tmp in path.parent.glob(path.name + ".*tmp"):  # what a killed write left
+            if _TMP.search(tmp.name):
+                tmp.unlink(missing_ok=True)
     manifest.unlink()
     if gone:
         logger.info("removed %d picture(s) of an earlier run from %s", gone, folder)
@@ -72,24 +76,34 @@ def record_pictures(folder: Path, paths: Sequence[Path]) -> None:
         f.writelines(f"{r}\n" for r in rels if not r.startswith("../"))
 
 
-def check_no_foreign_pictures(folder: Path, option: str) -> None:
+_TMP = re.compile(r"(\.\d+)?\.tmp$")  # a picture's temporary name (name.tmp, name.PID.tmp)
+
+
+def check_no_foreign_pictures(
+    folder: Path, option: str, within: Sequence[str] | None = None
+) -> None:
     """Refuse a picture ``folder`` holding files that no earlier run recorded (overwrite guard).
 
     A run replaces its own recorded pictures; anything else in the folder might be
-    overwritten by a picture of the same name, so it needs ``--overwrite``.
+    overwritten by a picture of the same name, so it needs ``--overwrite``. The
+    temporary file of a recorded picture (a run killed while writing it) is a run's.
+    ``within``: only the paths under these names (relative to ``folder``) can be
+    drawn over (default: every file of the folder).
     """
     folder = Path(folder)
     if not folder.is_dir():
         return
     manifest = folder / MANIFEST
     ours = set(manifest.read_text().splitlines()) if manifest.is_file() else set()
-    foreign = sorted(
-        p.relative_to(folder).as_posix()
-        for p in folder.rglob("*")
-        if p.is_file()
-        and p.name not in (MANIFEST, PARTIAL)
-        and p.relative_to(folder).as_posix() not in ours
-    )
+
+    def not_ours(p: Path) -> bool:
+        rel = p.relative_to(folder).as_posix()
+        if p.name in (MANIFEST, PARTIAL) or rel in ours or _TMP.sub("", rel) in ours:
+            return False
+        return within is None or any(rel == w or rel.startswith(w + "/") for w in within)
+
+    foreign = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
+                     if p.is_file() and not_ours(p))  # fmt: skip
     if foreign:
         shown = ", ".join(foreign[:3]) + (" ..." if len(foreign) > 3 else "")
         raise PictureFolderError(
