@@ -94,12 +94,14 @@ def describe(
     *,
     weights: str | Path | None = None,
     model: Any = None,
+    record: Mapping[str, str] | None = None,
 ) -> list[tuple[list[str], np.ndarray]]:
     """Descriptors of each ``(image_dir, names)`` set, extracted once into ``cache_dir``.
 
     Images whose extraction fails are dropped with a warning. The model is
     loaded only when some descriptor is missing from the cache, or an image
-    changed since it was cached (size or modification time).
+    changed since it was cached (size or modification time). ``record``: the
+    :func:`weights_record` of ``weights``/``model`` when the caller has it.
 
     Returns:
         per set ``(names_kept, float32 [N, D])``.
@@ -111,7 +113,7 @@ def describe(
     ext_conf = merge_conf(extract.get_conf(preset), conf.get("extract_overrides") or {}, "extract")
     cache_dir.mkdir(parents=True, exist_ok=True)
     weights_info = getattr(model, "weights_info", None)
-    weights_key = _weights_key(weights_record(weights, model), model)
+    weights_key = _weights_key(dict(record or weights_record(weights, model)), model)
     out = []
     for image_dir, names in sets:
         h5 = cache_path(cache_dir, image_dir, preset, weights_key)
@@ -227,12 +229,14 @@ def evaluate(
     dist = float(conf["positive_dist"])
     # ground truth first: a bad file fails before any extraction
     gt = load_ground_truth(query_dir, q_names, database_dir, db_names, ground_truth, dist)
+    record = weights_record(weights, model)
     (db_kept, db), (q_kept, q) = describe(
         conf,
         [(database_dir, db_names), (query_dir, q_names)],
         Path(cache_dir),
         weights=weights,
         model=model,
+        record=record,
     )
     if (db_kept, q_kept) != (db_names, q_names):  # unreadable images were left out
         db_names, q_names = db_kept, q_kept
@@ -292,7 +296,7 @@ def evaluate(
             "positive_dist": float(conf["positive_dist"]),
             "recall_at": asked,
             "without_positive": conf["without_positive"],
-            **weights_record(weights, model),
+            **record,
             "cache_dir": str(cache_dir),
         },
     }

@@ -15,7 +15,6 @@ import inspect
 import logging
 import os
 from collections.abc import Collection, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +26,7 @@ from .devices import pick_device
 from .extract_io import journal_dir
 from .io.h5 import list_names, read_attrs, read_descriptors
 from .io.pairs import check_pair_names, read_image_list, write_pairs
+from .pair_lists import Retrieval, build_pairs, names_only, sequential_pairs, unique_pairs
 from .pairs_conf import PairsError, confs, default_conf, get_conf, output_name
 from .retrieval import TopkStats, topk
 
@@ -39,6 +39,7 @@ __all__ = [
     "default_conf",
     "get_conf",
     "main",
+    "names_only",
     "output_name",
     "retrieve",
     "sequential_pairs",
@@ -113,23 +114,6 @@ def model_names(path: str | Path) -> list[str]:
     if not names:
         raise PairsError(f"--db-model: the reconstruction in {path} has no registered image")
     return names
-
-
-@dataclass
-class Retrieval:
-    """Top-k result: ``indices [Nq, k]`` into ``db_names`` (-1 = none), ``scores [Nq, k]``."""
-
-    query_names: list[str]
-    db_names: list[str]
-    scores: np.ndarray
-    indices: np.ndarray
-
-
-def names_only(queries: Sequence[str], db: Sequence[str] | None = None) -> Retrieval:
-    """A Retrieval without partners (``num`` 0): for sequential pairs, which need only names."""
-    q = list(queries)
-    none = np.zeros((len(q), 0), np.int64)
-    return Retrieval(q, list(q if db is None else db), none.astype(np.float32), none)
 
 
 def resolve_output(path: str | Path, default_name: str, what: str = "pairs file") -> Path:
@@ -308,50 +292,6 @@ def retrieve(
         if stats.recomputed:
             logger.info("bf16: %d query(s) recomputed in float32", stats.recomputed)
     return Retrieval(list(queries), list(db), scores.numpy(), idx.numpy())
-
-
-def unique_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
-    """Keep the first of ``(a, b)`` and ``(b, a)``, in order (pure)."""
-    if not pairs:
-        return []
-    ids: dict[str, int] = {}
-    a = np.array([ids.setdefault(x, len(ids)) for x, _ in pairs], dtype=np.int64)
-    b = np.array([ids.setdefault(y, len(ids)) for _, y in pairs], dtype=np.int64)
-    key = np.minimum(a, b) * len(ids) + np.maximum(a, b)
-    _, first = np.unique(key, return_index=True)
-    return [pairs[i] for i in np.sort(first)]
-
-
-def sequential_pairs(names: Sequence[str], window: int) -> list[tuple[str, str]]:
-    """Each image with its ``window`` successors in sorted order, within its sub-folder (pure)."""
-    by_dir: dict[str, list[str]] = {}
-    for n in sorted(set(names)):
-        by_dir.setdefault(n.rsplit("/", 1)[0] if "/" in n else "", []).append(n)
-    out = []
-    for group in by_dir.values():
-        for i, a in enumerate(group):
-            out.extend((a, b) for b in group[i + 1 : i + 1 + window])
-    return out
-
-
-def build_pairs(ret: Retrieval, conf: Mapping[str, Any]) -> list[tuple[str, str]]:
-    """Pairs in query order, partners by decreasing score; then unique and sequential rules."""
-    db = np.array(ret.db_names, dtype=object)
-    pairs: list[tuple[str, str]] = []
-    for q, row in zip(ret.query_names, ret.indices, strict=True):
-        pairs.extend((q, b) for b in db[row[row >= 0]])
-    unique = conf["unique"]
-    if unique is None:
-        unique = set(ret.query_names) == set(ret.db_names)
-    if unique:
-        pairs = unique_pairs(pairs)
-    window = int(conf["sequential"])
-    if window:
-        seen = {frozenset(p) for p in pairs}
-        extra = [p for p in sequential_pairs(ret.query_names, window) if frozenset(p) not in seen]
-        logger.info("Adding %d sequential pair(s) (window %d)", len(extra), window)
-        pairs.extend(extra)
-    return pairs
 
 
 def main(

@@ -125,6 +125,15 @@ def train_cli_args(folders: Path, out: Path) -> list[str]:
     ]
 
 
+def tiny_train_args(folders: Path, weights: Path) -> list[str]:
+    """megaloc-train for 2 iterations of 2 places at 126 px on the CPU, no warm-up, no workers."""
+    return [
+        "--dataset", f"folders:{folders}", "--iterations", "2", "--places-per-batch", "2",
+        "--image-size", "126", "--weights", str(weights), "--device", "cpu",
+        "train.num_workers=0", "train.warmup=0", "train.lr=1e-4",
+    ]  # fmt: skip
+
+
 @pytest.fixture
 def scene(tmp_path: Path):
     """12 unit 32-d descriptors of two sequences in hloc's layout: ``(tmp, names, x, h5)``."""
@@ -177,3 +186,8 @@ def synthetic_reference(tmp_path: Path) -> Path:
     (tmp_path / "sfm").mkdir()
     rec.write(tmp_path / "sfm")
     return tmp_path / "sfm"
+
+
+def utm_name(east: float, north: float, zone: int = 33, letter: str = "U") -> str:
+    """A VPR-style image name carrying UTM coordinates (``@east@north@zone@letter@lat@lon@...``)."""
+    return f"@{east:.2f}@{north:.2f}@{zone}@{letter}@55.7@13.2@pano@@@@@@@.jpg"

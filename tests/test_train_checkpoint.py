@@ -38,12 +38,17 @@ def _kill_at_rename(monkeypatch, name: str) -> None:
     monkeypatch.setattr(ckpt.os, "replace", replace)
 
 
+def _killed_save(monkeypatch, path, at: str, value: float, step: int) -> None:
+    """A save of ``tiny_model(value)`` at ``step`` killed (Ctrl-C) as it renames ``at``."""
+    with monkeypatch.context() as m:
+        _kill_at_rename(m, at)
+        with pytest.raises(KeyboardInterrupt):
+            ckpt.save_checkpoint(path, tiny_model(value), tiny_state(step))
+
+
 def test_kill_between_the_two_renames_is_finished_on_resume(tmp_path, monkeypatch):
     ckpt.save_checkpoint(tmp_path, tiny_model(1.0), tiny_state(5))
-    with monkeypatch.context() as m:
-        _kill_at_rename(m, ckpt.STATE_FILE)
-        with pytest.raises(KeyboardInterrupt):
-            ckpt.save_checkpoint(tmp_path, tiny_model(2.0), tiny_state(10))
+    _killed_save(monkeypatch, tmp_path, ckpt.STATE_FILE, 2.0, 10)
     assert _weight(tmp_path) == 2.0  # the new weights are in place, the old state too
     assert ckpt.read_state(tmp_path)["step"] == 5
     state = ckpt.load_checkpoint(tmp_path)
@@ -56,10 +61,7 @@ def test_kill_between_the_two_renames_is_finished_on_resume(tmp_path, monkeypatc
 
 
 def test_first_save_killed_between_the_renames_can_be_resumed(tmp_path, monkeypatch):
-    with monkeypatch.context() as m:
-        _kill_at_rename(m, ckpt.STATE_FILE)
-        with pytest.raises(KeyboardInterrupt):
-            ckpt.save_checkpoint(tmp_path, tiny_model(2.0), tiny_state(1))
+    _killed_save(monkeypatch, tmp_path, ckpt.STATE_FILE, 2.0, 1)
     (tmp_path / ckpt.CONFIG_FILE).write_text("seed: 0\n")
     assert not (tmp_path / ckpt.STATE_FILE).exists()
     ckpt.check_run_dir(tmp_path, resume=True, overwrite=False)
@@ -69,10 +71,7 @@ def test_first_save_killed_between_the_renames_can_be_resumed(tmp_path, monkeypa
 
 def test_kill_before_the_model_rename_keeps_the_old_pair(tmp_path, monkeypatch):
     ckpt.save_checkpoint(tmp_path, tiny_model(1.0), tiny_state(5))
-    with monkeypatch.context() as m:
-        _kill_at_rename(m, ckpt.MODEL_FILE)
-        with pytest.raises(KeyboardInterrupt):
-            ckpt.save_checkpoint(tmp_path, tiny_model(2.0), tiny_state(10))
+    _killed_save(monkeypatch, tmp_path, ckpt.MODEL_FILE, 2.0, 10)
     assert (tmp_path / f"{ckpt.STATE_FILE}.tmp").is_file()
     state = ckpt.load_checkpoint(tmp_path)
     assert state["step"] == 5 and _weight(tmp_path) == 1.0

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import tiny_train_args
 from safetensors.torch import load_file
 
 from megaloc_sfm.train import checkpoint as ckpt
@@ -21,24 +22,7 @@ def folders(tmp_path_factory, data_dir: Path) -> Path:
 
 
 def _args(folders: Path, weights: Path) -> list[str]:
-    return [
-        "--dataset",
-        f"folders:{folders}",
-        "--iterations",
-        "2",
-        "--places-per-batch",
-        "2",
-        "--image-size",
-        "126",
-        "--weights",
-        str(weights),
-        "--device",
-        "cpu",
-        "train.num_workers=0",
-        "train.warmup=0",
-        "train.lr=1e-4",
-        "train.log_every=1",
-    ]
+    return [*tiny_train_args(folders, weights), "train.log_every=1"]
 
 
 def _losses(run: Path) -> list[tuple[int, float]]:

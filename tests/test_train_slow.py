@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import tiny_train_args
 from safetensors.torch import load_file
 
 from megaloc_sfm.train import toydata
@@ -21,23 +22,7 @@ def test_two_cpu_runs_with_one_seed_are_identical(tmp_path, data_dir, fill_rule_
 
     photos = toydata.load_photos(sorted((data_dir / "lund" / "images").glob("*.jpg"))[:4])
     folders = toydata.make_folders(tmp_path / "f", photos)
-    args = [
-        "--dataset",
-        f"folders:{folders}",
-        "--iterations",
-        "2",
-        "--places-per-batch",
-        "2",
-        "--image-size",
-        "126",
-        "--weights",
-        str(fill_rule_weights),
-        "--device",
-        "cpu",
-        "train.num_workers=0",
-        "train.warmup=0",
-        "train.lr=1e-4",
-    ]
+    args = tiny_train_args(folders, fill_rule_weights)
     assert main([*args, "--output", str(tmp_path / "a")]) == 0
     assert main([*args, "--output", str(tmp_path / "b")]) == 0
     a = load_file(str(tmp_path / "a" / "model.safetensors"))

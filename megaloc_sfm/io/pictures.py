@@ -79,31 +79,38 @@ def record_pictures(folder: Path, paths: Sequence[Path]) -> None:
 _TMP = re.compile(r"(\.\d+)?\.tmp$")  # a picture's temporary name (name.tmp, name.PID.tmp)
 
 
+def foreign_files(folder: Path, within: Sequence[str] | None = None) -> list[str]:
+    """The files of ``folder`` (relative, sorted) that no run recorded as its pictures.
+
+    The temporary file of a recorded picture (a run killed while writing it) is a
+    run's. ``within``: only the paths under these names (relative to ``folder``)
+    count (default: every file of the folder).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    manifest = folder / MANIFEST
+    ours = set(manifest.read_text().splitlines()) if manifest.is_file() else set()
+
+    def not_ours(rel: str) -> bool:
+        if Path(rel).name in (MANIFEST, PARTIAL) or rel in ours or _TMP.sub("", rel) in ours:
+            return False
+        return within is None or any(rel == w or rel.startswith(w + "/") for w in within)
+
+    files = (p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
+    return sorted(rel for rel in files if not_ours(rel))
+
+
 def check_no_foreign_pictures(
     folder: Path, option: str, within: Sequence[str] | None = None
 ) -> None:
     """Refuse a picture ``folder`` holding files that no earlier run recorded (overwrite guard).
 
-    A run replaces its own recorded pictures; anything else in the folder might be
-    overwritten by a picture of the same name, so it needs ``--overwrite``. The
-    temporary file of a recorded picture (a run killed while writing it) is a run's.
-    ``within``: only the paths under these names (relative to ``folder``) can be
-    drawn over (default: every file of the folder).
+    A run replaces its own recorded pictures; anything else in the folder (under
+    ``within``, see :func:`foreign_files`) might be overwritten by a picture of the
+    same name, so it needs ``--overwrite``.
     """
-    folder = Path(folder)
-    if not folder.is_dir():
-        return
-    manifest = folder / MANIFEST
-    ours = set(manifest.read_text().splitlines()) if manifest.is_file() else set()
-
-    def not_ours(p: Path) -> bool:
-        rel = p.relative_to(folder).as_posix()
-        if p.name in (MANIFEST, PARTIAL) or rel in ours or _TMP.sub("", rel) in ours:
-            return False
-        return within is None or any(rel == w or rel.startswith(w + "/") for w in within)
-
-    foreign = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
-                     if p.is_file() and not_ours(p))  # fmt: skip
+    foreign = foreign_files(folder, within)
     if foreign:
         shown = ", ".join(foreign[:3]) + (" ..." if len(foreign) > 3 else "")
         raise PictureFolderError(
@@ -128,11 +135,4 @@ def finish_pictures(folder: Path) -> None:
 def interrupted_leftovers(folder: Path) -> bool:
     """True when ``folder`` holds only what an interrupted run recorded (a rerun may
     replace it without ``--overwrite``: no file of the user's, and nothing complete)."""
-    folder = Path(folder)
-    if not (folder / PARTIAL).is_file():
-        return False
-    try:
-        check_no_foreign_pictures(folder, "")
-    except PictureFolderError:
-        return False
-    return True
+    return (Path(folder) / PARTIAL).is_file() and not foreign_files(folder)
