@@ -1,7 +1,8 @@
 """Recall@N maths for place recognition: pure functions on rankings and positives.
 
 :mod:`megaloc_sfm.evaluate` does the I/O around them; the trainer's validation
-(:mod:`megaloc_sfm.train.validate`) calls :func:`recall_at_n` directly.
+(:mod:`megaloc_sfm.train.validate`) calls :func:`first_positive_rank` and
+:func:`recall_from_ranks` directly.
 """
 
 from __future__ import annotations

@@ -244,9 +244,14 @@ def _unwrap(obj: object, path: Path) -> dict[str, torch.Tensor]:
 
 
 def check_state_dict(
-    sd: dict[str, torch.Tensor], expected: dict[str, torch.Size], path: Path
+    sd: dict[str, torch.Tensor],
+    expected: dict[str, torch.Size],
+    path: Path,
+    what: str = "a MegaLoc checkpoint",
+    advice: str = f"Give MegaLoc's {HUB_FILE} ({HUB_REPO}) or a {HUB_FILE} megaloc-train wrote",
 ) -> None:
-    """Raise WeightsError listing missing, unexpected and mis-shaped tensors."""
+    """Raise WeightsError listing missing, unexpected and mis-shaped tensors (``path`` is not
+    ``what``; ``advice`` says what to give instead)."""
     missing = [k for k in expected if k not in sd]
     unexpected = [k for k in sd if k not in expected]
     shapes = [
@@ -260,10 +265,7 @@ def check_state_dict(
             more = f", ... ({len(items) - 5} more)" if len(items) > 5 else ""
             problems.append(f"{len(items)} {label}: {', '.join(items[:5])}{more}")
     if problems:
-        raise WeightsError(
-            f"{path} is not a MegaLoc checkpoint: " + "; ".join(problems) + f". Give MegaLoc's "
-            f"{HUB_FILE} ({HUB_REPO}) or a {HUB_FILE} that megaloc-train wrote"
-        )
+        raise WeightsError(f"{path} is not {what}: " + "; ".join(problems) + f". {advice}")
 
 
 def load_megaloc(

@@ -64,6 +64,30 @@ def test_gsv_cities(tmp_path, photos):
     assert one.num_places == 3
 
 
+def test_gsv_cities_sub_batches_keep_to_one_city(tmp_path, photos, caplog):
+    """As GSV-Cities' loader shuffles places only within a city, a sub-batch is one city's
+    (both cities come up); ``same_city: false`` mixes them; a sub-batch larger than every
+    city mixes them with one warning."""
+    root = toydata.make_gsv_cities(tmp_path / "gsv", photos[:8])
+
+    def cities(src, seed, places=3):
+        groups = src.sample(np.random.default_rng(seed), places, 2)
+        _check_batch(groups, places, 2)
+        return {r.path.parent.name for g in groups for r in g}
+
+    (src,) = build_sources({"type": "gsv_cities", "root": str(root)})
+    drawn = [cities(src, seed) for seed in range(40)]
+    assert all(len(c) == 1 for c in drawn)
+    assert {c.pop() for c in drawn} == {"Lund", "Paris"}
+    (mixed,) = build_sources({"type": "gsv_cities", "root": str(root), "same_city": False})
+    assert any(len(cities(mixed, seed)) == 2 for seed in range(40))
+    with caplog.at_level("WARNING"):
+        assert [len(cities(src, seed, places=5)) for seed in range(3)] == [2, 2, 2]
+    assert caplog.text.count("sub-batches mix cities") == 1
+    with pytest.raises(DatasetError, match="same_city must be true or false"):
+        build_sources({"type": "gsv_cities", "root": str(root), "same_city": "yes"})
+
+
 def test_sf_xl_frontal_lateral(tmp_path, photos):
     from megaloc_sfm.train.datasets.sf_xl import angle_diff, bearing, parse_name
 
@@ -327,3 +351,20 @@ def test_posed_scannet_layout(tmp_path, photos):
     _check_batch(groups, 1, 4)
     with pytest.raises(DatasetError):  # rescans of one room never share a sub-batch
         _draw(src, 2, 4)
+
+
+def test_a_clique_of_exactly_per_place_images_can_be_drawn(tmp_path):
+    """4 images that all overlap: each has 3 neighbours, which is all a clique of 4 needs."""
+    from megaloc_sfm.train.datasets.base import ImageRef
+    from megaloc_sfm.train.sampler import CovisGraph, sample_cliques
+
+    refs = [ImageRef(tmp_path / f"{i}.jpg") for i in range(4)]
+    clique = CovisGraph(refs, [{j for j in range(4) if j != i} for i in range(4)], "room")
+    assert clique.can_hold(4)
+    assert not clique.can_hold(5)  # only 4 images
+    path = CovisGraph(refs, [{1}, {0, 2}, {1, 3}, {2}], "corridor")  # a chain: degree <= 2
+    assert path.can_hold(3) and not path.can_hold(4)
+    (group,) = sample_cliques(np.random.default_rng(0), [path, clique], 1, 4)
+    assert sorted(r.path.name for r in group) == ["0.jpg", "1.jpg", "2.jpg", "3.jpg"]
+    with pytest.raises(DatasetError, match="could only draw 0 non-overlapping groups of 4"):
+        sample_cliques(np.random.default_rng(0), [path], 1, 4)

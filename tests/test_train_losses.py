@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from megaloc_sfm.train.loop import accumulate_step, coerce_numbers, default_conf, lr_factor
 from megaloc_sfm.train.losses import MultiSimilarity, make_labels
-from megaloc_sfm.train.trainable import forward_train, set_trainable
+from megaloc_sfm.train.trainable import forward_train, set_dropout, set_trainable
 
 
 def test_multi_similarity_loss_and_mined_fraction():
@@ -126,6 +126,28 @@ def test_megaloc_split_forward_and_accumulation(fill_rule_model):
     assert summed["backbone.blocks.8.attn.qkv.weight"].abs().sum() > 0
 
 
+@torch.no_grad()
+def test_salad_dropout_acts_in_training_only(fill_rule_model):
+    """SALAD's two dropout layers (0.3, as the reference trains) change train-mode outputs,
+    not eval-mode ones, and add no tensor to the checkpoint."""
+    model = copy.deepcopy(fill_rule_model)
+    assert set(model.state_dict()) == set(fill_rule_model.state_dict())
+    x = torch.randn(2, 3, 126, 126, generator=torch.Generator().manual_seed(3))
+    ref = model(x)  # eval mode
+    assert set_dropout(model, 0.3) == 2
+    model.train()
+    torch.manual_seed(0)
+    a = model(x)
+    torch.manual_seed(0)
+    assert torch.equal(a, model(x))  # seeded
+    assert not torch.allclose(a, ref, atol=1e-3)
+    set_dropout(model, 0.0)
+    assert torch.allclose(model(x), ref, atol=1e-5)
+    model.eval()
+    set_dropout(model, 0.3)
+    assert torch.allclose(model(x), ref, atol=1e-6)
+
+
 def test_easy_batch_mines_nothing_and_still_backpropagates():
     labels = make_labels(2, 4)
     x = torch.zeros(8, 8)
@@ -152,3 +174,28 @@ def test_augmentation_is_seeded_and_normalises():
     mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
     std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
     assert torch.allclose(plain, (images.float() / 255 - mean) / std)
+
+
+def test_mined_fraction_of_a_handmade_batch():
+    """2 places x 2 images on a circle (cosine = cos of the angle between them):
+    a1 0°, a2 60° (place 0), b1 90°, b2 200° (place 1). With epsilon 0.1 the miner keeps a
+    positive pair (anchor, p) when s(p) - 0.1 < the anchor's hardest negative, and a
+    negative pair (anchor, n) when s(n) + 0.1 > the anchor's easiest positive:
+
+    a1: pos a2 0.5; negs b1 0, b2 -0.94      -> none
+    a2: pos a1 0.5; negs b1 0.87, b2 -0.77   -> (a2, a1), (a2, b1)
+    b1: pos b2 -0.34; negs a1 0, a2 0.87     -> (b1, b2), (b1, a1), (b1, a2)
+    b2: pos b1 -0.34; negs a1 -0.94, a2 -0.77 -> none
+
+    5 pairs mined of the 4 x 3 = 12 ordered pairs of distinct images (4 positive, 8 negative).
+    """
+    import math
+
+    angles = torch.tensor([0.0, 60.0, 90.0, 200.0]) * math.pi / 180
+    x = torch.stack([angles.cos(), angles.sin()], dim=1)
+    out = MultiSimilarity()(x, make_labels(2, 2))
+    assert out.mined_fraction == pytest.approx(5 / 12)
+    # 3 places x 3 images at one point each (all positives easy, all negatives -1 or -0.5):
+    # nothing is mined
+    pts = torch.tensor([[1.0, 0.0], [-0.5, 0.866], [-0.5, -0.866]]).repeat_interleave(3, dim=0)
+    assert MultiSimilarity()(pts, make_labels(3, 3)).mined_fraction == 0.0

@@ -54,7 +54,8 @@ BAD = [
     (["train.lr=.nan"], "--lr / train.lr must be a positive number"),
     (["train.precision=fp16"], "train.precision must be one of bf16, fp32"),
     (["train.warmup=-1"], "train.warmup must be an integer of at least 0"),
-    (["augment.ops=14"], "augment.ops must be an integer from 0 to 13"),
+    (["train.dropout=1"], "train.dropout must be a number from 0 to below 1"),
+    (["augment.ops=15"], "augment.ops must be an integer from 0 to 14"),
     (["augment.magnitude=0"], "augment.magnitude must be a number above 0 and below 30"),
     (["train.grad_clip=0"], "train.grad_clip must be a positive number or null"),
     (["seed=-1"], "seed must be an integer >= 0"),
@@ -79,6 +80,7 @@ def test_bad_settings_refused_before_any_work(tmp_path, folders, capsys, extra, 
         (["val.every=0"], "val.every must be an integer of at least 1"),
         (["val.batch_size=0"], "val.batch_size must be an integer of at least 1"),
         (["val.metric=R@3"], "val.metric must be one of R@1, R@5, R@10"),
+        (["val.without_positive=drop"], "val.without_positive must be one of miss, skip"),
         (["val.image_size=100"], "val.image_size must be an integer of at least 126"),
         # 5 database images: R@5 would be 100% whatever the weights, it cannot pick the best
         (["val.metric=R@5"], "val.metric R@5 cannot pick the best weights"),
@@ -114,6 +116,28 @@ def test_validation_leaves_out_recalls_the_database_cannot_tell_apart(val_set):
     assert val.ns == [1]  # R@5 and R@10 need more than 5 database images
     recalls = val.evaluate(_MeanColour(), torch.device("cpu"))
     assert list(recalls) == ["R@1"] and 0 <= recalls["R@1"] <= 100
+
+
+@pytest.mark.parametrize(("policy", "expected"), [("miss", 50.0), ("skip", 100.0)])
+def test_validation_counts_queries_without_positive_as_megaloc_eval_does(
+    tmp_path, val_set, policy, expected
+):
+    """Two queries, copies of database photos; one has no positive. megaloc-eval's default
+    counts it as a miss (R@1 50%, not the 100% that leaving it out gives)."""
+    from megaloc_sfm.train.options import normalise
+    from megaloc_sfm.train.validate import ValidationSet
+
+    root = tmp_path / "val"
+    (root / "query").mkdir(parents=True)
+    (root / "ref").mkdir()
+    for path in sorted((val_set / "ref").iterdir()):
+        (root / "ref" / path.name).write_bytes(path.read_bytes())
+    for name, source in (("a.jpg", "0000000.jpg"), ("b.jpg", "0000012.jpg")):
+        (root / "query" / name).write_bytes((val_set / "ref" / source).read_bytes())
+    (root / "ground_truth.txt").write_text("a.jpg 0000000.jpg\n")  # b.jpg: no positive
+    conf = normalise({"val": {"root": str(root), "image_size": 126, "without_positive": policy}})
+    recalls = ValidationSet(conf["val"]).evaluate(_MeanColour(), torch.device("cpu"))
+    assert recalls == {"R@1": expected}
 
 
 def test_warmup_is_capped_for_runs_shorter_than_it():

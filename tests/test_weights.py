@@ -68,7 +68,7 @@ def test_renamed_tensor_is_listed(tmp_path):
     msg = str(err.value)
     assert "189 missing" in msg and "1 unexpected: aggregator.linear.biasX" in msg
     assert "184 more" in msg  # the first five are named, the rest counted
-    assert msg.endswith("or a model.safetensors that megaloc-train wrote")  # what to do
+    assert msg.endswith("or a model.safetensors megaloc-train wrote")  # what to do
 
 
 def test_wrong_shape_is_listed(tmp_path, fill_rule_weights):

@@ -19,8 +19,9 @@ from __future__ import annotations
 import argparse
 import re
 from collections.abc import Sequence
+from pathlib import Path
 
-from .common import add_common_args, run
+from .common import add_common_args, nonempty, run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,8 +31,17 @@ def build_parser() -> argparse.ArgumentParser:
         "loss, one sub-batch per dataset per iteration.",
     )
     p.add_argument("overrides", nargs="*", help="config overrides key=value (e.g. train.lr=2e-5)")
-    p.add_argument("--config", help="YAML config (e.g. configs/train.yaml)")
-    p.add_argument("--output", required=True, help="run folder (model.safetensors, state, config)")
+    p.add_argument(
+        "--config",
+        type=nonempty("--config", "a YAML file or a bundled name, or leave the option out"),
+        help="YAML config: a file, or a bundled name (train, train_colmap)",
+    )
+    p.add_argument(
+        "--output",
+        required=True,
+        type=nonempty("--output", "a run folder"),
+        help="run folder (model.safetensors, state, config)",
+    )
     p.add_argument(
         "--dataset",
         action="append",
@@ -46,7 +56,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, help="training image side, at least 126 (paper: 224)")
     p.add_argument("--lr", type=float, help="learning rate, above 0")
     p.add_argument("--device", help="auto (default), cpu or cuda")
-    p.add_argument("--val", help="validation set folder (query/, ref/, ground_truth.txt)")
+    p.add_argument(
+        "--val",
+        type=nonempty("--val", "a validation set folder, or leave the option out"),
+        help="validation set folder (query/, ref/, ground_truth.txt)",
+    )
+    p.add_argument(
+        "--init",
+        help="megaloc (default): fine-tune the MegaLoc checkpoint of --weights; dinov2: start as "
+        "the paper does, from a DINOv2 ViT-B/14 backbone (--weights: dinov2_vitb14_pretrain.pth; "
+        "without it, downloaded) with SALAD and the linear layer initialised anew",
+    )
     p.add_argument(
         "--resume",
         action="store_true",
@@ -61,10 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def conf_from_args(args: argparse.Namespace) -> dict:
     """The user configuration: YAML file, then the quick options, then key=value overrides."""
-    from ..config import load_yaml, merge_conf, parse_dotlist
+    from ..config import load_config, merge_conf, parse_dotlist
     from ..train.datasets import parse_dataset_arg
 
-    conf: dict = load_yaml(args.config) if args.config else {}
+    conf: dict = load_config(args.config) if args.config else {}
     quick: dict = {}
     if args.dataset:
         quick["datasets"] = [parse_dataset_arg(d) for d in args.dataset]
@@ -84,6 +104,8 @@ def conf_from_args(args: argparse.Namespace) -> dict:
         quick["device"] = args.device
     if args.weights:
         quick["weights"] = args.weights
+    if args.init:
+        quick["init"] = args.init
     if args.val:
         quick["val"] = {"root": args.val}
     from ..train.loop import default_conf
@@ -147,8 +169,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
 
     def body(args: argparse.Namespace) -> int:
+        from ..colmap.checks import writable_folder
         from ..train.loop import main as train_main
 
+        writable_folder(Path(args.output), "--output")  # before datasets and weights are read
         out = train_main(
             conf_from_args(args), args.output, resume=args.resume, overwrite=args.overwrite
         )

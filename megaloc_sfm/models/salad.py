@@ -68,6 +68,7 @@ class SALAD(nn.Module):
         mlp_dim: int = 512,
         sinkhorn_iters: int = 3,
         fused: bool = True,
+        dropout: float = 0.3,
     ) -> None:
         super().__init__()
         self.clusters = clusters
@@ -77,16 +78,17 @@ class SALAD(nn.Module):
         self.token_features = nn.Sequential(
             nn.Linear(channels, mlp_dim), nn.ReLU(), nn.Linear(mlp_dim, token_dim)
         )
-        # Index 1 was a Dropout in training; kept as Identity so the names match.
+        # Index 1 is SALAD's dropout (0.3 in the reference training); it has no tensors and
+        # does nothing in eval mode, so the checkpoint's names and descriptors are unaffected.
         self.cluster_features = nn.Sequential(
             nn.Conv2d(channels, mlp_dim, 1),
-            nn.Identity(),
+            nn.Dropout(dropout),
             nn.ReLU(),
             nn.Conv2d(mlp_dim, cluster_dim, 1),
         )
         self.score = nn.Sequential(
             nn.Conv2d(channels, mlp_dim, 1),
-            nn.Identity(),
+            nn.Dropout(dropout),
             nn.ReLU(),
             nn.Conv2d(mlp_dim, clusters, 1),
         )

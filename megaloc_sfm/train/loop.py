@@ -84,6 +84,22 @@ def pick_device(name: str, local_rank: int) -> torch.device:
     return device
 
 
+TRAIN_EXTRAS = ("scipy", "pytorch_metric_learning")  # the [train] extra's modules in use
+
+
+def require_train_extras() -> None:
+    """UserError naming the ``[train]`` extra's missing modules (before any work)."""
+    import importlib.util
+
+    from ..errors import UserError
+
+    missing = [m for m in TRAIN_EXTRAS if importlib.util.find_spec(m) is None]
+    if missing:
+        raise UserError(
+            f"megaloc-train needs {', '.join(missing)}: pip install 'megaloc_sfm[train]'"
+        )
+
+
 def main(
     conf: dict[str, Any], output: str | Path, *, resume: bool = False, overwrite: bool = False
 ) -> Path:
@@ -97,10 +113,12 @@ def main(
     from ..weights import load_megaloc
     from .augment import TrainTransform
     from .datasets import build_sources
+    from .init_weights import load_dinov2_init
     from .resume import resume_conf
-    from .trainable import set_trainable
+    from .trainable import set_dropout, set_trainable
     from .validate import ValidationSet
 
+    require_train_extras()
     output = Path(output)
     if resume:
         ckpt.check_run_dir(output, resume, overwrite)  # reads only
@@ -156,8 +174,13 @@ def main(
             warm,
         )
 
-    model, winfo = load_megaloc(output / ckpt.MODEL_FILE if resume else conf["weights"], device)
+    if resume or conf["init"] == "megaloc":
+        start = output / ckpt.MODEL_FILE if resume else conf["weights"]
+        model, winfo = load_megaloc(start, device)
+    else:
+        model, winfo = load_dinov2_init(conf["weights"], device, conf["seed"])
     trained = set_trainable(model, tc["trainable_blocks"])
+    set_dropout(model, tc["dropout"])
     params = [p for n, p in model.named_parameters() if p.requires_grad]
     dist.broadcast_parameters(params)
     opt = make_optimizer(params, tc["lr"], tc["weight_decay"])

@@ -16,6 +16,7 @@ from typing import Any
 
 from ..config import ConfigError, merge_conf
 from ..models.dinov2 import PATCH, round_to_patch
+from .init_weights import INITS
 from .validate import RECALL_NS
 from .validate import default_conf as val_default
 
@@ -24,7 +25,11 @@ logger = logging.getLogger(__name__)
 default_conf: dict[str, Any] = {
     "seed": 0,
     "device": "auto",  # auto | cpu | cuda
-    "weights": None,  # starting checkpoint; None: $MEGALOC_WEIGHTS or the hub
+    # megaloc: fine-tune a MegaLoc checkpoint (weights; None: $MEGALOC_WEIGHTS or the hub);
+    # dinov2: the paper's start, a DINOv2 ViT-B/14 backbone (weights: its .pth; None: download)
+    # with SALAD and the linear layer initialised anew
+    "init": "megaloc",
+    "weights": None,
     "datasets": [],  # list of {type: ..., root: ..., <options>}
     "train": {
         "iterations": 40000,
@@ -32,6 +37,7 @@ default_conf: dict[str, Any] = {
         "images_per_place": 4,
         "image_size": 224,
         "trainable_blocks": 4,
+        "dropout": 0.3,  # SALAD's dropout in training, as in the reference SALAD / MegaLoc code
         "lr": 1e-5,
         "weight_decay": 1e-4,
         "warmup": 500,  # capped at a tenth of the iterations when not shorter than them
@@ -63,6 +69,7 @@ FLAGS = {
     "device": "--device",
     "weights": "--weights",
     "val.root": "--val",
+    "init": "--init",
 }
 
 
@@ -171,6 +178,10 @@ def check_conf(conf: dict[str, Any]) -> None:
     datasets = conf["datasets"]
     if not isinstance(datasets, list) or not all(isinstance(d, dict) for d in datasets):
         raise ConfigError("datasets must be a list of {type: ..., root: ...} entries")
+    from .datasets import dataset_conf
+
+    for i, spec in enumerate(datasets):
+        dataset_conf(spec, f"datasets.{i}")  # type, options and values; reads no file
     tc = conf["train"]
     check_batch_shape(tc)
     _need_int(conf, "train.iterations", 1)
@@ -179,6 +190,8 @@ def check_conf(conf: dict[str, Any]) -> None:
     _need_number(conf, "train.lr", "a positive number (e.g. 1e-5)", lambda v: v > 0)
     _need_number(conf, "train.weight_decay", "a number >= 0", lambda v: v >= 0)
     _need_int(conf, "train.warmup", 0)
+    _need_choice(conf, "init", INITS)
+    _need_number(conf, "train.dropout", "a number from 0 to below 1", lambda v: 0 <= v < 1)
     _need_choice(conf, "train.schedule", SCHEDULES)
     _need_number(conf, "train.min_lr_ratio", "a number from 0 to 1", lambda v: 0 <= v <= 1)
     if tc["grad_clip"] is not None:
@@ -204,15 +217,33 @@ def check_conf(conf: dict[str, Any]) -> None:
         _need_int(conf, "val.every", 1)
         metrics = tuple(f"R@{n}" for n in RECALL_NS)
         _need_choice(conf, "val.metric", metrics)
+        _need_choice(conf, "val.without_positive", ("miss", "skip"))
 
 
 def _magnitude(value: float) -> bool:
     return 0 < value < 30  # kornia's RandAugment range
 
 
+def check_groups(default: dict[str, Any], conf: dict[str, Any], where: str = "") -> None:
+    """Raise ConfigError when a group of options (``train``, ``val``, ...) is given a value
+    that is not a mapping (``train=5``, ``train: [1, 2]``)."""
+    for key, base in default.items():
+        if not isinstance(base, dict) or not base:
+            continue
+        value, path = conf[key], f"{where}{key}"
+        if not isinstance(value, dict):
+            raise ConfigError(
+                f"{path} is a group of options, not a value: set the options inside it "
+                f"(e.g. {path}.{next(iter(base))}=...), got {path}={value!r}"
+            )
+        check_groups(base, value, f"{path}.")
+
+
 def normalise(conf: dict[str, Any] | None, where: str = "conf") -> dict[str, Any]:
     """``conf`` merged on :data:`default_conf`, numbers coerced, every value checked."""
-    out = coerce_numbers(merge_conf(default_conf, conf, where), default_conf)
+    out = merge_conf(default_conf, conf, where)
+    check_groups(default_conf, out)
+    out = coerce_numbers(out, default_conf)
     if isinstance(out["train"]["grad_clip"], str):
         with contextlib.suppress(ValueError):  # else check_conf names it
             out["train"]["grad_clip"] = float(out["train"]["grad_clip"])

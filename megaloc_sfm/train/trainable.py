@@ -38,6 +38,15 @@ def set_trainable(model: nn.Module, blocks: int = 4) -> list[str]:
     return names
 
 
+def set_dropout(model: nn.Module, p: float) -> int:
+    """Set the probability of SALAD's two dropout layers (active in train mode only);
+    return how many were set."""
+    layers = [m for m in model.aggregator.agg.modules() if isinstance(m, nn.Dropout)]
+    for m in layers:
+        m.p = p
+    return len(layers)
+
+
 def forward_train(model: nn.Module, x: torch.Tensor, blocks: int = 4) -> torch.Tensor:
     """MegaLoc's forward with the frozen prefix under ``torch.no_grad()``.
 

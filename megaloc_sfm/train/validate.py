@@ -16,7 +16,7 @@ import torch
 
 from ..config import ConfigError
 from ..errors import UserError
-from ..recall import recall_at_n
+from ..recall import first_positive_rank, recall_from_ranks
 from .augment import resize_square
 
 RECALL_NS = (1, 5, 10)  # the recalls computed; val.metric picks one of them
@@ -30,6 +30,9 @@ default_conf: dict[str, Any] = {
     "batch_size": 16,
     "every": 1000,  # iterations between validations (and at the end)
     "metric": "R@1",  # the recall that picks the best checkpoint
+    # queries without a positive: "miss" counts them as misses, as megaloc-eval does by
+    # default (and the evaluation behind the paper's tables); "skip" leaves them out
+    "without_positive": "miss",
 }
 
 
@@ -100,6 +103,8 @@ class ValidationSet:
         model.train(was_training)
         k = max(self.ns)
         ranked = torch.topk(q @ d.T, k, dim=1).indices.cpu().numpy()
-        valid = [i for i, p in enumerate(self.positives) if len(p)]
-        recall = recall_at_n(ranked[valid], [self.positives[i] for i in valid], self.ns)
+        first = first_positive_rank(ranked, self.positives)  # -1 for queries without positive
+        if self.conf["without_positive"] == "skip":
+            first = first[[i for i, p in enumerate(self.positives) if len(p)]]
+        recall = recall_from_ranks(first, self.ns)
         return {f"R@{n}": value for n, value in recall.items()}

@@ -9,16 +9,24 @@ gives two (frontal and lateral).
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
+from types import ModuleType
 from typing import Any
 
 from ...config import merge_conf
-from .base import DatasetError, ImageRef, TrainSource
+from .base import DatasetError, ImageRef, TrainSource, need_path
 
 TYPES = ("folders", "gsv_cities", "sf_xl", "msls", "colmap", "posed")
 
 
-def build_sources(spec: dict[str, Any], where: str = "dataset") -> list[TrainSource]:
-    """Build the source(s) of one dataset entry ``{type: ..., <options>}``."""
+def dataset_conf(spec: dict[str, Any], where: str = "dataset") -> tuple[ModuleType, dict]:
+    """The module of one dataset entry ``{type: ..., <options>}`` and its checked options.
+
+    Raises a one-line error naming ``where.key`` for an unknown type or option, a missing
+    or empty ``root`` and an unusable value (each module's ``check_conf``); reads no file.
+    """
+    if not isinstance(spec, Mapping):
+        raise DatasetError(f"{where} must be a mapping {{type: ..., root: ...}}, got {spec!r}")
     spec = dict(spec)
     kind = spec.pop("type", None)
     if kind not in TYPES:
@@ -27,6 +35,14 @@ def build_sources(spec: dict[str, Any], where: str = "dataset") -> list[TrainSou
     conf = merge_conf(module.default_conf, spec, where)
     if conf.get("root") is None:
         raise DatasetError(f"{where}: the {kind} dataset needs a 'root' folder")
+    need_path(conf, "root", where, f"the {kind} dataset's folder", optional=False)
+    module.check_conf(conf, where)
+    return module, conf
+
+
+def build_sources(spec: dict[str, Any], where: str = "dataset") -> list[TrainSource]:
+    """Build the source(s) of one dataset entry ``{type: ..., <options>}``."""
+    module, conf = dataset_conf(spec, where)
     return module.build(conf)
 
 
@@ -40,4 +56,12 @@ def parse_dataset_arg(text: str) -> dict[str, Any]:
     return {"type": kind, "root": root}
 
 
-__all__ = ["TYPES", "DatasetError", "ImageRef", "TrainSource", "build_sources", "parse_dataset_arg"]
+__all__ = [
+    "TYPES",
+    "DatasetError",
+    "ImageRef",
+    "TrainSource",
+    "build_sources",
+    "dataset_conf",
+    "parse_dataset_arg",
+]

@@ -9,10 +9,14 @@ COLMAP covisibility, pose proximity, ...).
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -133,6 +137,62 @@ class GroupSource(TrainSource):
 
     def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
         return sample_groups(rng, self.groups, places, per_place)
+
+
+def need_int(conf: dict[str, Any], key: str, where: str, low: int = 1) -> None:
+    """``conf[key]`` is an integer of at least ``low`` (a string of digits is converted);
+    else DatasetError naming ``where.key``."""
+    value = conf[key]
+    if isinstance(value, str):
+        with contextlib.suppress(ValueError):
+            value = conf[key] = int(value)
+    if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):
+        raise DatasetError(f"{where}.{key} must be an integer >= {low}, got {value!r}")
+
+
+def need_number(
+    conf: dict[str, Any],
+    key: str,
+    where: str,
+    what: str,
+    ok: Callable[[float], bool],
+) -> None:
+    """``conf[key]`` is a finite number that passes ``ok`` (a numeric string such as ``1e-2``,
+    which YAML reads as text, is converted); else DatasetError naming ``where.key``."""
+    value = conf[key]
+    if isinstance(value, str):
+        with contextlib.suppress(ValueError):
+            value = conf[key] = float(value)
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if not (number and math.isfinite(value) and ok(value)):
+        raise DatasetError(f"{where}.{key} must be {what}, got {value!r}")
+
+
+def need_bool(conf: dict[str, Any], key: str, where: str) -> None:
+    """``conf[key]`` is true or false; else DatasetError naming ``where.key``."""
+    if not isinstance(conf[key], bool):
+        raise DatasetError(f"{where}.{key} must be true or false, got {conf[key]!r}")
+
+
+def need_names(conf: dict[str, Any], key: str, where: str, what: str) -> None:
+    """``conf[key]`` is null or a list of non-empty strings (``what``: e.g. city names)."""
+    value = conf[key]
+    if value is None:
+        return
+    if not (isinstance(value, list) and all(isinstance(v, str) and v for v in value)):
+        raise DatasetError(f"{where}.{key} must be a list of {what} or null, got {value!r}")
+
+
+def need_path(conf: dict[str, Any], key: str, where: str, what: str, optional: bool) -> None:
+    """``conf[key]`` is a non-empty path (or null when ``optional``); an empty one would
+    mean the working directory."""
+    value = conf[key]
+    if value is None and optional:
+        return
+    if not isinstance(value, str | Path):
+        raise DatasetError(f"{where}.{key} must be the path of {what}, got {value!r}")
+    if not str(value).strip():
+        raise DatasetError(f"{where}.{key} is empty: give the path of {what}")
 
 
 def require_dir(path: str | Path, what: str) -> Path:

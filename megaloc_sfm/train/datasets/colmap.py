@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from ..sampler import CovisGraph, GraphSource
-from .base import DatasetError, ImageRef, TrainSource, require_dir
+from .base import DatasetError, ImageRef, TrainSource, need_number, require_dir
 
 default_conf: dict[str, Any] = {
     "root": None,
@@ -91,6 +91,31 @@ class ColmapSource(GraphSource):
 
     name = "colmap"
     too_sparse = "images that pairwise share colmap.min_overlap of their 3D points"
+
+
+CLASSES = ("component", "reconstruction")
+
+
+def check_conf(conf: dict[str, Any], where: str) -> None:
+    """Raise DatasetError naming ``where.key`` for an unusable option (before any scan)."""
+    need_number(conf, "min_overlap", where, "a fraction above 0 and at most 1", _fraction)
+    if conf["classes"] not in CLASSES:
+        raise DatasetError(
+            f"{where}.classes must be {' or '.join(CLASSES)}, got {conf['classes']!r}"
+        )
+    recs = conf["reconstructions"]
+    items = recs if isinstance(recs, list) else [recs]
+    if recs is not None and not (
+        items and all(isinstance(r, str | Path) and str(r).strip() for r in items)
+    ):
+        raise DatasetError(
+            f"{where}.reconstructions must be a COLMAP model folder, a list of them, or null "
+            f"(sparse/ in or next to root), got {recs!r}"
+        )
+
+
+def _fraction(value: float) -> bool:
+    return 0 < value <= 1
 
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:

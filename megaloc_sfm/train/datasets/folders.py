@@ -17,7 +17,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from .base import DatasetError, GroupSource, ImageRef, TrainSource, require_dir
+from .base import DatasetError, GroupSource, ImageRef, TrainSource, need_int, require_dir
 
 default_conf: dict[str, Any] = {"root": None, "min_images": 4}
 
@@ -43,6 +43,11 @@ class FoldersSource(GroupSource):
                 "dataset needs one folder per place (root/place_name/*.jpg)"
             )
         self.groups = list(self.places.values())
+
+
+def check_conf(conf: dict[str, Any], where: str) -> None:
+    """Raise DatasetError naming ``where.key`` for an unusable option (before any scan)."""
+    need_int(conf, "min_images", where)
 
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:

@@ -45,7 +45,17 @@ from typing import Any
 import numpy as np
 
 from ..sampler import hard_place_batch
-from .base import DatasetError, ImageRef, TrainSource, require_dir
+from .base import (
+    DatasetError,
+    ImageRef,
+    TrainSource,
+    need_bool,
+    need_int,
+    need_names,
+    need_number,
+    need_path,
+    require_dir,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -283,6 +293,22 @@ def select_cities(base: Path, cities: list[str] | None) -> list[str]:
         )
         raise DatasetError(f"no MSLS training city folder under {base}{why}")
     return chosen
+
+
+def check_conf(conf: dict[str, Any], where: str) -> None:
+    """Raise DatasetError naming ``where.key`` for an unusable option (before any scan)."""
+    need_names(conf, "cities", where, "city folder names")
+    need_bool(conf, "exclude_panoramas", where)
+    for key in ("radius", "place_spacing"):
+        need_number(conf, key, where, "a number of metres above 0", lambda v: v > 0)
+    need_number(conf, "max_angle", where, "a number of degrees from 0 to 180", _degrees)
+    for key in ("min_images", "min_sequences", "hard_pool"):
+        need_int(conf, key, where)
+    need_path(conf, "descriptors", where, "a descriptor file (.h5), or null", optional=True)
+
+
+def _degrees(value: float) -> bool:
+    return 0 <= value <= 180
 
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from ..sampler import CovisGraph, GraphSource
-from .base import DatasetError, ImageRef, TrainSource, require_dir
+from .base import DatasetError, ImageRef, TrainSource, need_number, require_dir
 
 default_conf: dict[str, Any] = {"root": None, "max_distance": 10.0, "max_angle": 30.0}
 
@@ -121,6 +121,14 @@ class PosedSource(GraphSource):
 
     name = "posed"
     too_sparse = "images within the overlap limits"
+
+
+def check_conf(conf: dict[str, Any], where: str) -> None:
+    """Raise DatasetError naming ``where.key`` for an unusable option (before any scan)."""
+    need_number(conf, "max_distance", where, "a number above 0", lambda v: v > 0)
+    need_number(
+        conf, "max_angle", where, "a number of degrees from 0 to 180", lambda v: 0 <= v <= 180
+    )
 
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:

@@ -41,7 +41,17 @@ from typing import Any
 
 import numpy as np
 
-from .base import DatasetError, ImageRef, TrainSource, choose, crop_panorama, require_dir
+from .base import (
+    DatasetError,
+    ImageRef,
+    TrainSource,
+    choose,
+    crop_panorama,
+    need_bool,
+    need_int,
+    need_number,
+    require_dir,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -243,6 +253,28 @@ def build_classes(
     for cid in classes:
         groups[(cid[0] % stride, cid[1] % stride)].append(cid)
     return classes, [groups[k] for k in sorted(groups)]
+
+
+VIEWS = ("frontal", "lateral")
+
+
+def check_conf(conf: dict[str, Any], where: str) -> None:
+    """Raise DatasetError naming ``where.key`` for an unusable option (before any scan)."""
+    need_number(conf, "cell_size", where, "a number of metres above 0", lambda v: v > 0)
+    need_int(conf, "group_stride", where)
+    need_number(conf, "focal_distance", where, "a number of metres >= 0", lambda v: v >= 0)
+    need_int(conf, "min_images", where)
+    need_bool(conf, "panoramas", where)
+    need_number(conf, "heading_tolerance", where, "a number of degrees from 0 to 180", _degrees)
+    views = conf["views"]
+    if not (isinstance(views, list) and views and all(v in VIEWS for v in views)):
+        raise DatasetError(
+            f"{where}.views must be a non-empty list of {' and '.join(VIEWS)}, got {views!r}"
+        )
+
+
+def _degrees(value: float) -> bool:
+    return 0 <= value <= 180
 
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:
