@@ -2,6 +2,8 @@
 
 ``from megaloc_sfm import MegaLoc`` gives the model; the stages (``extract``,
 ``pairs``, ``colmap``, ``train``, ``evaluate``) each have a ``main`` function.
+The named configurations (``--config sfm_global``) ship in ``megaloc_sfm/configs/``;
+``megaloc_sfm.config.bundled_configs()`` lists them. MIT licence (see LICENSE).
 """
 
 from __future__ import annotations

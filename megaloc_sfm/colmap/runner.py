@@ -135,14 +135,33 @@ class ColmapLog:
     glog opens the file with the first message, so a run that skips every
     pycolmap stage writes no log (no-op reruns leave none behind); each stage
     that runs records in its info the log it wrote to.
+
+    Creating it points pycolmap's log at ``outputs``; leaving the ``with`` block (or
+    :meth:`close`) gives the log back, error or not. glog cannot report where its log
+    went before, so it goes back to stderr alone (as ``pycolmap.logging.alsologtostderr``
+    and ``stderrthreshold`` say), with no log file.
     """
 
     def __init__(self, outputs: Path) -> None:
         self.outputs = outputs
         self.before = set(outputs.glob(LOG_PREFIX + "*"))
         self.started = False
+        self.closed = False
         # pycolmap's own messages, if any, go there too
         pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(outputs / LOG_PREFIX))
+
+    def __enter__(self) -> ColmapLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the log file and stop sending pycolmap's log to ``outputs`` (idempotent)."""
+        if not self.closed:
+            self.closed = True
+            # "" is glog's "no file for this level": the file is flushed and closed
+            pycolmap.logging.set_log_destination(pycolmap.logging.INFO, "")
 
     def wrap(self, body: Callable[[], dict[str, Any]]) -> Callable[[], dict[str, Any]]:
         """``body``, run with the log started, its info naming the log (``LOG_INFO``)."""

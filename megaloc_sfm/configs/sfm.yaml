@@ -1,6 +1,7 @@
 # megaloc-sfm defaults: MegaLoc retrieval -> SIFT -> matching of those pairs -> incremental SfM.
 # Every key is checked: a misspelled key, or a pycolmap option pycolmap does not have, is an error.
-retrieval: megaloc          # megaloc | exhaustive | sequential
+retrieval: megaloc          # megaloc | exhaustive | sequential | file (pairs_file)
+pairs_file: null            # retrieval file: a pairs file to match (--pairs-file)
 num_pairs: 20               # retrieved pairs per image (--num)
 sequential_overlap: 10      # for retrieval: sequential
 descriptors:
@@ -27,3 +28,4 @@ mapping:
   incremental: {}           # pycolmap.IncrementalPipelineOptions, e.g. {mapper: {init_min_num_inliers: 100}}
   global: {}                # pycolmap.GlobalPipelineOptions
 min_registered: 2           # fewer registered images -> exit status 1 (--min-registered)
+check_disk_space: true      # refuse SIFT when the disk cannot hold the database's estimate

@@ -10,7 +10,11 @@
 # MSLS: cities: null takes every train_val/ city except the val cities cph and sf (MSLS val).
 seed: 0
 device: auto
-weights: null            # starting point; null: $MEGALOC_WEIGHTS, then the hub
+# the paper's start: a DINOv2 ViT-B/14 backbone, SALAD and the linear layer initialised anew;
+# weights: dinov2_vitb14_pretrain.pth (null: downloaded once into torch hub's cache).
+# init: megaloc fine-tunes a MegaLoc checkpoint instead (weights null: $MEGALOC_WEIGHTS, the hub)
+init: dinov2
+weights: null
 datasets:
   - type: sf_xl          # EigenPlaces classes: gives 2 sub-batches (frontal, lateral)
     root: /data/sf_xl/raw/train/panoramas
