@@ -6,8 +6,9 @@ Queries without any positive are reported and counted as misses, as the
 evaluation code behind the paper's tables does (``without_positive: skip``
 leaves them out instead). A query that is itself a database image (the same
 file, e.g. one folder given as both) is left out of its own ranking and
-positives. Descriptors are extracted into HDF5 files of a cache folder, named after
-the image folder, the preset and the weights, and reused by later runs.
+positives. Descriptors are extracted into HDF5 files of a cache folder and reused
+by later runs with the same weights and descriptor settings (see
+:mod:`megaloc_sfm.eval_cache`).
 
 The recall maths is pure and lives in :mod:`megaloc_sfm.recall`; :func:`evaluate`
 does the I/O and :func:`main` also writes the JSON report.
@@ -15,7 +16,6 @@ does the I/O and :func:`main` also writes the JSON report.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -26,6 +26,14 @@ from typing import Any
 import numpy as np
 
 from .config import merge_conf
+from .eval_cache import (
+    SPEED_ONLY,
+    cache_path,
+    describe,
+    descriptor_settings,
+    extract_conf,
+    weights_record,
+)
 from .recall import (
     EvaluationError,
     drop_self,
@@ -34,7 +42,30 @@ from .recall import (
     split_recall_ns,
 )
 
+__all__ = [
+    "SPEED_ONLY",
+    "EvaluationError",
+    "cache_path",
+    "default_conf",
+    "describe",
+    "descriptor_settings",
+    "evaluate",
+    "extract_conf",
+    "main",
+    "same_files",
+    "weights_record",
+    "write_predictions",
+]
+
 logger = logging.getLogger(__name__)
+
+#: how messages name the arguments of :func:`evaluate` and :func:`main` (the CLI: its options)
+LABELS: dict[str, str] = {
+    "output": "output",
+    "predictions_dir": "predictions_dir",
+    "database_dir": "database_dir",
+    "query_dir": "query_dir",
+}
 
 default_conf: dict[str, Any] = {
     "extract": "megaloc",  # a preset name of megaloc_sfm.extract.confs
@@ -44,105 +75,6 @@ default_conf: dict[str, Any] = {
     "without_positive": "miss",  # queries without a positive: "miss" (count them) or "skip"
     "predictions": {"num": 0, "failures_only": False, "k": 5, "tile_height": 240},
 }
-
-
-# ----------------------------------------------------------------------------- descriptors
-
-
-def weights_record(weights: str | Path | None, model: Any = None) -> dict[str, str]:
-    """``{"weights": where from, "weights_sha256": ...}`` of an evaluation, without loading.
-
-    The SHA-256 (of ``weights`` or ``$MEGALOC_WEIGHTS``, of the Hugging Face cache's
-    file, or the one a loaded ``model`` records) also keys the descriptor cache, so
-    the same weights reached another way reuse it. Empty when unknown.
-    """
-    from .colmap.weights_id import weights_identity
-
-    info = getattr(model, "weights_info", None)
-    if model is not None and info is None:
-        return {"weights": "(loaded model)", "weights_sha256": ""}
-    sha, _ = weights_identity(weights, model)
-    if info is not None:
-        where = str(info.description)
-    elif weights or os.environ.get("MEGALOC_WEIGHTS"):
-        where = str(Path(str(weights or os.environ["MEGALOC_WEIGHTS"])).expanduser().absolute())
-    else:
-        where = "hf://gberton/MegaLoc/model.safetensors (Hugging Face cache)"
-    return {"weights": where, "weights_sha256": sha or ""}
-
-
-def _weights_key(record: dict[str, str], model: Any) -> str:
-    if record["weights_sha256"]:
-        return "sha256:" + record["weights_sha256"]
-    if model is not None:
-        return f"model-object:{id(model)}"  # unidentified weights: never reused by another process
-    return "default:" + record["weights"]
-
-
-def cache_path(cache_dir: Path, image_dir: Path, preset: str, weights_key: str) -> Path:
-    """``cache_dir/<folder>-<preset>-<hash>.h5``; the hash covers the folder and the weights."""
-    key = f"{Path(image_dir).resolve()}|{preset}|{weights_key}"
-    digest = hashlib.sha1(key.encode()).hexdigest()[:10]
-    stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in Path(image_dir).resolve().name)
-    return cache_dir / f"{stem or 'images'}-{preset}-{digest}.h5"
-
-
-def describe(
-    conf: Mapping[str, Any],
-    sets: Sequence[tuple[Path, list[str]]],
-    cache_dir: Path,
-    *,
-    weights: str | Path | None = None,
-    model: Any = None,
-    record: Mapping[str, str] | None = None,
-) -> list[tuple[list[str], np.ndarray]]:
-    """Descriptors of each ``(image_dir, names)`` set, extracted once into ``cache_dir``.
-
-    Images whose extraction fails are dropped with a warning. The model is
-    loaded only when some descriptor is missing from the cache, or an image
-    changed since it was cached (size or modification time). ``record``: the
-    :func:`weights_record` of ``weights``/``model`` when the caller has it.
-
-    Returns:
-        per set ``(names_kept, float32 [N, D])``.
-    """
-    from . import extract
-    from .io.h5 import read_descriptors
-
-    preset = str(conf["extract"])
-    ext_conf = merge_conf(extract.get_conf(preset), conf.get("extract_overrides") or {}, "extract")
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    weights_info = getattr(model, "weights_info", None)
-    weights_key = _weights_key(dict(record or weights_record(weights, model)), model)
-    out = []
-    for image_dir, names in sets:
-        h5 = cache_path(cache_dir, image_dir, preset, weights_key)
-        missing = extract.pending(h5, image_dir, names)  # also images changed since
-        failed: dict[str, str] = {}
-        if missing:
-            if model is None:
-                from .weights import load_megaloc
-
-                device = extract.pick_device(ext_conf["device"])
-                model, weights_info = load_megaloc(weights, device=device)
-            logger.info("extracting %d descriptors of %s into %s", len(missing), image_dir, h5)
-            report = extract.run(
-                ext_conf,
-                image_dir,
-                h5,
-                image_list=list(names),
-                model=model,
-                weights_info=weights_info,
-                shard=(0, 1),
-            )
-            failed = dict(report.failed)
-        else:
-            logger.info("reusing the %d cached descriptors of %s (%s)", len(names), image_dir, h5)
-        for name, why in failed.items():
-            logger.warning("left out %s: %s", name, why)
-        kept = [n for n in names if n not in failed]
-        out.append(read_descriptors(h5, kept))
-    return out
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -183,17 +115,22 @@ def evaluate(
     query_dir: str | Path,
     *,
     ground_truth: str | Path | None = None,
-    cache_dir: str | Path = "megaloc_eval_cache",
+    cache_dir: str | Path | None = None,
     weights: str | Path | None = None,
     model: Any = None,
     predictions_dir: str | Path | None = None,
     overwrite: bool = False,
+    labels: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
     """Extract (or reuse) descriptors, retrieve, and compute recall@N.
 
+    Descriptors are cached in ``cache_dir`` (default ``megaloc_eval_cache`` in the
+    current folder; :func:`main` puts it beside its output, as megaloc-eval does).
     With ``conf["predictions"]["num"] > 0`` pictures of that many queries (the
     first ones, or the first failures at recall@1 with ``failures_only``) and
-    ``predictions.tsv`` (every query) go to ``predictions_dir``.
+    ``predictions.tsv`` (every query) go to ``predictions_dir`` (default
+    ``predictions``, beside the output with :func:`main`). ``labels``: how messages
+    name the arguments (:data:`LABELS`; the CLI gives its option names).
 
     Returns:
         the result dict written by :func:`main` (``recall`` keyed by N as strings).
@@ -202,7 +139,10 @@ def evaluate(
     from .io.images import list_images
     from .retrieval import topk
 
+    lab = {**LABELS, **(labels or {})}
     conf = merge_conf(default_conf, conf)
+    cache_dir = Path("megaloc_eval_cache" if cache_dir is None else cache_dir)
+    ext_conf = extract_conf(conf)  # a bad override fails before any work
     database_dir, query_dir = Path(database_dir), Path(query_dir)
     ns = sorted({int(n) for n in conf["recall_at"]})
     if not ns or ns[0] < 1:
@@ -213,12 +153,10 @@ def evaluate(
         )
     pconf = conf["predictions"]
     if pconf["num"] > 0:
-        if predictions_dir is None:
-            raise EvaluationError("pictures asked for but no predictions folder given")
         from .io.pictures import check_picture_folder
 
-        predictions_dir = Path(predictions_dir)
-        check_picture_folder(predictions_dir, [database_dir, query_dir], "--predictions-dir")
+        predictions_dir = Path("predictions" if predictions_dir is None else predictions_dir)
+        check_picture_folder(predictions_dir, [database_dir, query_dir], lab["predictions_dir"])
         from .io.pictures import interrupted_leftovers
 
         # what an interrupted run drew is replaced without --overwrite; anything else is not
@@ -233,7 +171,7 @@ def evaluate(
     (db_kept, db), (q_kept, q) = describe(
         conf,
         [(database_dir, db_names), (query_dir, q_names)],
-        Path(cache_dir),
+        cache_dir,
         weights=weights,
         model=model,
         record=record,
@@ -258,7 +196,7 @@ def evaluate(
         raise EvaluationError(
             f"no query has a positive among the {len(db_names)} database images "
             f"(ground truth: {gt.source}, positive distance {conf['positive_dist']} m); "
-            "check --database, --queries and the ground truth"
+            f"check {lab['database_dir']}, {lab['query_dir']} and the ground truth"
         )
     skip = conf["without_positive"] == "skip"
     if without:
@@ -293,6 +231,7 @@ def evaluate(
             "queries": str(query_dir),
             "extract": conf["extract"],
             "extract_overrides": dict(conf["extract_overrides"]),
+            "descriptors": descriptor_settings(ext_conf),
             "positive_dist": float(conf["positive_dist"]),
             "recall_at": asked,
             "without_positive": conf["without_positive"],
@@ -349,20 +288,37 @@ def main(
     output: str | Path,
     *,
     overwrite: bool = False,
+    cache_dir: str | Path | None = None,
+    predictions_dir: str | Path | None = None,
+    labels: Mapping[str, str] | None = None,
     **kwargs: Any,
 ) -> Path:
     """Run :func:`evaluate` and write its result as JSON to ``output``; returns ``output``.
 
-    Keyword arguments are those of :func:`evaluate`; an existing ``output`` is
-    refused unless ``overwrite``.
+    Keyword arguments are those of :func:`evaluate`; the cache and the pictures
+    default to ``megaloc_eval_cache/`` and ``predictions/`` beside ``output`` (as
+    megaloc-eval's); an existing ``output`` is refused unless ``overwrite``.
     """
+    lab = {**LABELS, **(labels or {})}
     output = Path(output)
     if output.is_dir():
         raise EvaluationError(
-            f"--output must be a file path (e.g. {output / 'results.json'}), not a folder: {output}"
+            f"{lab['output']} must be a file path (e.g. {output / 'results.json'}), not a "
+            f"folder: {output}"
         )
     _output_free(output, overwrite, "results file")
-    result = evaluate(conf, database_dir, query_dir, overwrite=overwrite, **kwargs)
+    result = evaluate(
+        conf,
+        database_dir,
+        query_dir,
+        overwrite=overwrite,
+        cache_dir=output.parent / "megaloc_eval_cache" if cache_dir is None else cache_dir,
+        predictions_dir=output.parent / "predictions"
+        if predictions_dir is None
+        else predictions_dir,
+        labels=labels,
+        **kwargs,
+    )
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_name(output.name + ".tmp")
     tmp.write_text(json.dumps(result, indent=2) + "\n")

@@ -45,6 +45,7 @@ from .extract_env import (
     PRECISIONS,
     ExtractError,
     autocast_for,
+    cast_for_autocast,
     check_output,
     file_attrs,
     fingerprint,
@@ -188,6 +189,7 @@ def run(
         from .weights import load_megaloc
 
         model, weights_info = load_megaloc(weights, device=device)
+        cast_for_autocast(model, conf["precision"])  # our own copy: cast once, not per batch
     elif weights_info is None:
         weights_info = getattr(model, "weights_info", None)
         if weights_info is None:
@@ -345,5 +347,17 @@ def main(
     output: str | Path,
     **kwargs: Any,
 ) -> Path:
-    """Like :func:`run` (same arguments); returns the path of the file written."""
+    """hloc's ``main(conf, image_dir, export_dir)``: :func:`run`, returning the file written.
+
+    ``output`` is the descriptor file (``.h5``/``.hdf5``), or a folder (existing, or
+    a name ending with ``/``): the file is then ``output / (conf["output"] + ".h5")``,
+    e.g. ``global-feats-megaloc.h5``, as hloc names its exports. Other keyword
+    arguments are :func:`run`'s.
+    """
+    conf = get_conf(conf)
+    raw = os.fspath(output)
+    if raw.endswith(("/", os.sep)) or Path(raw).is_dir():
+        output = Path(raw) / f"{conf['output']}.h5"
+        logger.info("output %s is a folder: writing %s", raw, output)
+    check_output(output, "output")
     return run(conf, image_dir, output, **kwargs).output

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from .config import ConfigError, merge_conf
 from .devices import check_device_name
 from .extract_env import PRECISIONS
+from .models import MODELS
 from .models.megaloc import IMAGENET_MEAN, IMAGENET_STD, PATCH
 
 MIN_PATCHES = 65  # SALAD's minimum (the model raises ValueError below it)
@@ -93,7 +94,8 @@ def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
 
 
 def validate(conf: Mapping[str, Any]) -> None:
-    """Raise ConfigError on values the stage cannot use."""
+    """Raise ConfigError on values the stage cannot use; each message names the key."""
+    _check_types(conf)
     p = conf["preprocessing"]
     if p["resize"] is not None and p["resize_max"] is not None:
         raise ConfigError("set either preprocessing.resize or preprocessing.resize_max, not both")
@@ -113,12 +115,55 @@ def validate(conf: Mapping[str, Any]) -> None:
                 f"needs an integer of at least {MIN_SIDE} (9 patches of {PATCH} pixels)"
             )
     check_device_name(conf.get("device", "auto"))
-    if p["interpolation"] not in ("bilinear", "bicubic", "area", "nearest"):
-        raise ConfigError(f"preprocessing.interpolation '{p['interpolation']}' is not supported")
+    if p["interpolation"] not in INTERPOLATIONS:
+        raise ConfigError(
+            f"preprocessing.interpolation {p['interpolation']!r} is not supported; use one of "
+            f"{', '.join(INTERPOLATIONS)}"
+        )
     if conf["precision"] not in PRECISIONS:
-        raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}")
-    if int(conf["batch_size"]) < 1 or int(conf["num_workers"]) < 0:
-        raise ConfigError("batch_size must be >= 1 and num_workers >= 0")
+        raise ConfigError(
+            f"precision must be one of {', '.join(PRECISIONS)}, not {conf['precision']!r}"
+        )
+
+
+#: interpolation modes of ``torch.nn.functional.interpolate`` that the resizing accepts
+INTERPOLATIONS = ("bilinear", "bicubic", "area", "nearest")
+#: the integer settings and their smallest value
+_INTEGERS = {"batch_size": 1, "num_workers": 0, "fold_every": 1}
+#: the flags, ``group.key`` for those of a group
+_BOOLEANS = (
+    "as_half",
+    "preprocessing.resize_force",
+    "preprocessing.antialias",
+    "preprocessing.exif_orientation",
+)
+
+
+def _check_types(conf: Mapping[str, Any]) -> None:
+    """Groups are mappings, the model is registered, flags are bools and counts are ints."""
+    for group in ("model", "preprocessing"):
+        if not isinstance(conf[group], Mapping):
+            key, value = next(iter(default_conf[group].items()))
+            raise ConfigError(
+                f"{group} must be a mapping of {', '.join(default_conf[group])} (e.g. "
+                f"{group}.{key}={value}), not {conf[group]!r}"
+            )
+    if not isinstance(conf["output"], str) or not conf["output"].strip():
+        raise ConfigError(f"output must be a file name (without .h5), not {conf['output']!r}")
+    name = conf["model"]["name"]
+    if not isinstance(name, str) or name not in MODELS:
+        raise ConfigError(
+            f"model.name {name!r} is not a model of megaloc_sfm; known: {', '.join(MODELS)}"
+        )
+    for key in _BOOLEANS:
+        group, _, leaf = key.rpartition(".")
+        value = (conf[group] if group else conf)[leaf]
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} must be true or false, not {value!r}")
+    for key, low in _INTEGERS.items():
+        value = conf[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ConfigError(f"{key} must be an integer >= {low}, not {value!r}")
 
 
 def target_size(height: int, width: int, prep: Mapping[str, Any]) -> tuple[int, int]:

@@ -48,6 +48,24 @@ def autocast_for(precision: str, device: torch.device):
     return torch.autocast(device_type=device.type, dtype=dtype)
 
 
+def cast_for_autocast(model: torch.nn.Module, precision: str) -> torch.nn.Module:
+    """Cast the Linear and Conv2d layers of ``model`` in place, once, to the dtype that autocast
+    runs them in for ``precision`` (bf16 / fp16; fp32: unchanged).
+
+    Autocast would cast these ~0.9 GB of weights again on every batch (its cache lives only as
+    long as the context); cast once, the outputs are bit-identical (the same roundings) and a
+    batch of one image runs about twice as fast on the CPU. Everything else (LayerNorm,
+    LayerScale, embeddings, SALAD's transport) keeps float32.
+    """
+    if precision == "fp32":
+        return model
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+    for module in model.modules():
+        if isinstance(module, torch.nn.Linear | torch.nn.Conv2d):
+            module.to(dtype)
+    return model
+
+
 def file_attrs(conf: Mapping[str, Any], info: Any) -> dict[str, Any]:
     """The attributes recorded in the descriptor file."""
     from importlib.metadata import PackageNotFoundError, version

@@ -40,6 +40,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from .config import ConfigError
 from .errors import UserError
 from .io.h5 import (
     FINGERPRINT_KEYS,
@@ -202,7 +203,10 @@ class DescriptorWriter:
         self.output = Path(output)
         self.overwrite = overwrite
         self.attrs = dict(attrs)
-        self.fold_every = max(1, int(fold_every))
+        ok = isinstance(fold_every, int) and not isinstance(fold_every, bool)
+        if not ok or fold_every < 1:  # was clamped to 1: --fold-every -5 passed silently
+            raise ConfigError(f"fold_every must be an integer >= 1, not {fold_every!r}")
+        self.fold_every = fold_every
         self.hint = hint
         self.dir = journal_dir(self.output)
         self._lock: Any = None

@@ -120,12 +120,15 @@ def latlon_to_local(
 
     Uses the ellipsoid's radii of curvature at the origin (equirectangular),
     so distances are exact to well under 0.1 % over a few kilometres.
-    ``origin`` defaults to the mean position. Returns float64 ``[N, 2]``.
+    ``origin`` defaults to the mean position, the longitude averaged on the circle (points
+    either side of the antimeridian average near 180, not 0). Returns float64 ``[N, 2]``.
     """
     lat = np.atleast_1d(np.asarray(lat, np.float64))
     lon = np.atleast_1d(np.asarray(lon, np.float64))
     if origin is None:
-        origin = (float(lat.mean()), float(lon.mean()))
+        rad = np.radians(lon)
+        mean_lon = math.degrees(math.atan2(float(np.sin(rad).mean()), float(np.cos(rad).mean())))
+        origin = (float(lat.mean()), mean_lon)
     phi0 = math.radians(origin[0])
     s = math.sin(phi0)
     meridian = _A * (1.0 - _E2) / (1.0 - _E2 * s * s) ** 1.5

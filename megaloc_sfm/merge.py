@@ -11,6 +11,7 @@ entries kept) unless ``overwrite``.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -37,6 +38,18 @@ _SHARD = re.compile(r"\.rank(\d+)-of-(\d+)$")
 
 class MergeError(UserError, ValueError):
     """Inputs that cannot be joined (missing, unfinished, incompatible, conflicting)."""
+
+
+def check_atol(value: Any) -> float:
+    """``value`` as the duplicate tolerance: a finite number >= 0, else MergeError (``inf``
+    would let any two descriptors of one name pass, ``nan`` none)."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value) and value >= 0):
+        raise MergeError(
+            f"--atol / atol must be a finite number >= 0 (default {default_conf['atol']:g}), "
+            f"got {value!r}"
+        )
+    return float(value)
 
 
 def find_shards(output: str | Path) -> list[Path]:
@@ -133,6 +146,7 @@ def main(
             kept, its settings checked) unless ``overwrite``.
     """
     conf = merge_conf(default_conf, conf)
+    atol = check_atol(conf["atol"])
     try:
         check_output(output)
     except ExtractError as err:
@@ -161,7 +175,7 @@ def main(
         with h5py.File(tmp, "w") as out:
             write_attrs(out, merged)
             for p in inputs:
-                _copy(p, out, where, float(conf["atol"]))
+                _copy(p, out, where, atol)
         os.replace(tmp, output)
     finally:
         tmp.unlink(missing_ok=True)

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import inspect
 import logging
-import os
 from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,140 +24,37 @@ import torch
 from .config import ConfigError
 from .devices import pick_device
 from .extract_io import journal_dir
-from .io.h5 import list_names, read_attrs, read_descriptors
-from .io.pairs import check_pair_names, read_image_list, write_pairs
+from .io.h5 import list_names, read_descriptors
+from .io.pairs import check_pair_names, write_pairs
 from .pair_lists import Retrieval, build_pairs, names_only, sequential_pairs, unique_pairs
 from .pairs_conf import PairsError, confs, default_conf, get_conf, output_name
+from .pairs_paths import check_output, labels_for, resolve_descriptors, resolve_output
+from .pairs_select import check_same_model, model_names, paths_of, select_names
 from .retrieval import TopkStats, topk
 
 __all__ = [
     "ConfigError",
     "PairsError",
+    "PairsReport",
     "Retrieval",
     "build_pairs",
+    "check_output",
+    "check_same_model",
     "confs",
     "default_conf",
     "get_conf",
     "main",
+    "model_names",
     "names_only",
     "output_name",
+    "resolve_output",
     "retrieve",
+    "run",
     "sequential_pairs",
     "unique_pairs",
 ]
 
 logger = logging.getLogger(__name__)
-
-
-def _select(
-    pool: Sequence[str],
-    prefix: str | Sequence[str] | None,
-    names: str | Path | Sequence[str] | None,
-    role: str,
-    where: str,
-    unreadable: Collection[str] = (),
-) -> list[str]:
-    """hloc's ``parse_names``: a prefix filter over ``pool``, else a list, else the pool.
-
-    Listed names in ``unreadable`` (images that could not be read, already reported)
-    are left out instead of refused.
-    """
-    if prefix is not None:
-        pre = (prefix,) if isinstance(prefix, str) else tuple(prefix)
-        out = [n for n in pool if n.startswith(pre)]
-        if not out:
-            raise PairsError(
-                f"no {role} image in {where} starts with {', '.join(map(repr, pre))} "
-                f"(--{role}-prefix); names look like {', '.join(map(repr, pool[:3]))}"
-            )
-        return out
-    if names is not None:
-        if isinstance(names, str | Path):
-            out = read_image_list(names)
-        else:
-            out = list(dict.fromkeys(names))
-        missing = sorted(set(out) - set(pool))
-        if unreadable and missing:
-            gone = set(missing) & set(unreadable)
-            out = [n for n in out if n not in gone]
-            missing = [n for n in missing if n not in gone]
-            if gone:
-                logger.warning(
-                    "%d %s image(s) of --%s-list could not be read and get no pairs",
-                    len(gone), role, role,
-                )  # fmt: skip
-        if missing:
-            shown = ", ".join(map(repr, missing[:5])) + (" ..." if len(missing) > 5 else "")
-            raise PairsError(
-                f"{len(missing)} {role} image(s) of --{role}-list are not in {where}: {shown}"
-            )
-        if not out:
-            raise PairsError(f"the {role} list names no image")
-        return out
-    if not pool:
-        raise PairsError(f"no {role} image: {where} holds no descriptor")
-    return list(pool)
-
-
-def model_names(path: str | Path) -> list[str]:
-    """Names of the images registered in a COLMAP reconstruction (folder of .bin/.txt files)."""
-    import pycolmap
-
-    path = Path(path)
-    if not path.is_dir():
-        raise PairsError(f"--db-model: reconstruction folder not found: {path}")
-    try:
-        rec = pycolmap.Reconstruction(str(path))
-    except Exception as err:  # pycolmap raises plain RuntimeError/ValueError
-        raise PairsError(f"--db-model: cannot read a COLMAP model in {path}: {err}") from err
-    names = sorted(rec.images[i].name for i in rec.reg_image_ids())
-    if not names:
-        raise PairsError(f"--db-model: the reconstruction in {path} has no registered image")
-    return names
-
-
-def resolve_output(path: str | Path, default_name: str, what: str = "pairs file") -> Path:
-    """``path``, or ``path/default_name`` when it is an existing folder or ends with a separator.
-
-    hloc passes export folders; this lets ``--output outputs/`` mean
-    ``outputs/<default_name>`` (the folder is created when it is missing).
-    """
-    raw = str(path)
-    p = Path(path)
-    if p.is_dir() or raw.endswith(("/", os.sep)):
-        p = p / default_name
-        logger.info("%s %s is a folder: writing %s", what.capitalize(), raw, p)
-    return p
-
-
-#: file attributes that must agree for descriptors of two files to be compared
-SAME_MODEL_KEYS = ("model", "descriptor_dim", "weights_sha256")
-
-
-def check_same_model(files: Sequence[Path]) -> None:
-    """Refuse descriptor files made by different models or weights (PairsError).
-
-    Compared where both files record the attribute (files of other tools may not);
-    weights by SHA-256.
-    """
-    seen: dict[str, tuple[Path, Any]] = {}
-    for f in dict.fromkeys(files):
-        attrs = read_attrs(f)
-        for key in SAME_MODEL_KEYS:
-            value = attrs.get(key)
-            if value in (None, ""):
-                continue
-            first = seen.setdefault(key, (f, value))
-            if str(first[1]) != str(value):
-                raise PairsError(
-                    f"{first[0]} and {f} were made with different {key.replace('_sha256', '')} "
-                    f"({first[1]} vs {value}), so their descriptors cannot be compared; "
-                    "extract both with the same model and weights"
-                )
-
-
-def _paths(p: str | Path | Sequence[str | Path]) -> list[Path]:
-    return [Path(p)] if isinstance(p, str | Path) else [Path(x) for x in p]
 
 
 def retrieve(
@@ -187,8 +84,8 @@ def retrieve(
     if device is None and conf["device"] not in ("auto", "cpu"):
         logger.warning("--index faiss runs on the CPU (faiss-cpu): --device %s is not used",
                        conf["device"])  # fmt: skip
-    qfiles = _paths(descriptors)
-    dfiles = qfiles if db_descriptors is None else _paths(db_descriptors)
+    qfiles = paths_of(descriptors)
+    dfiles = qfiles if db_descriptors is None else paths_of(db_descriptors)
     qwhere = ", ".join(map(str, qfiles))
     dwhere = ", ".join(map(str, dfiles))
     for f in dict.fromkeys([*qfiles, *dfiles]):
@@ -206,7 +103,7 @@ def retrieve(
         if db_descriptors is None:
             dpool = qpool
     check_same_model(qfiles if db_descriptors is None else [*qfiles, *dfiles])
-    queries = _select(qpool, query_prefix, query_list, "query", qwhere, unreadable)
+    queries = select_names(qpool, query_prefix, query_list, "query", qwhere, unreadable)
     if db_model is not None:
         gone = set(unreadable) - set(dpool)
         db = [n for n in model_names(db_model) if n not in gone]
@@ -217,7 +114,7 @@ def retrieve(
                 f"in {dwhere}: {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}"
             )
     else:
-        db = _select(dpool, db_prefix, db_list, "db", dwhere, unreadable)
+        db = select_names(dpool, db_prefix, db_list, "db", dwhere, unreadable)
     check_pair_names([*queries, *db], f"{qwhere} / {dwhere}")
     if int(conf["num"]) == 0:  # sequential pairs only: the names suffice
         logger.info("num is 0: no retrieval, %d query name(s) for sequential pairs", len(queries))
@@ -294,38 +191,147 @@ def retrieve(
     return Retrieval(list(queries), list(db), scores.numpy(), idx.numpy())
 
 
+@dataclass
+class PairsReport:
+    """What :func:`run` wrote. ``descriptors``: the query descriptor file read (or completed
+    from ``image_dir``), None for sequential pairs from names alone; ``failed``: images of
+    ``image_dir`` that could not be read (name -> reason), which get no pairs."""
+
+    output: Path
+    descriptors: Path | None
+    num_pairs: int
+    num_queries: int
+    failed: dict[str, str] = field(default_factory=dict)
+
+
+def run(
+    conf: str | Mapping[str, Any] | None,
+    descriptors: str | Path | Sequence[str | Path] | None,
+    output: str | Path | None = None,
+    *,
+    overwrite: bool = False,
+    image_dir: str | Path | None = None,
+    image_list: str | Path | Sequence[str] | None = None,
+    extract_conf: str | Mapping[str, Any] | None = None,
+    weights: str | Path | None = None,
+    labels: Mapping[str, str] | None = None,
+    **kwargs: Any,
+) -> PairsReport:
+    """Write the pairs of :func:`retrieve` to a pairs file (see :func:`main`).
+
+    ``image_dir``: complete the one ``descriptors`` file (default: the extraction
+    preset's file beside ``output``) with the images of that folder first, with
+    ``extract_conf`` (a preset of :mod:`megaloc_sfm.extract`, default ``megaloc``;
+    its device, when ``auto``, follows ``conf["device"]``) and ``weights``;
+    ``image_list`` restricts the folder. ``labels``: how messages name the
+    arguments (see :data:`megaloc_sfm.pairs_paths.LABELS`; the CLI gives its options).
+    """
+    from .extract_conf import get_conf as extraction_conf
+
+    lab = labels_for(labels)
+    conf = get_conf(conf)
+    selection, overrides = _split_kwargs(kwargs)
+    if overrides:
+        conf = get_conf({**conf, **overrides})
+    given = [] if descriptors is None else paths_of(descriptors)
+    if image_dir is None and not given:
+        raise PairsError(
+            f"give {lab['image_dir']} (extracts what is missing) or {lab['descriptors']}"
+        )
+    if image_dir is None and image_list is not None:
+        raise PairsError(f"{lab['image_list']} needs {lab['image_dir']}")
+    if image_dir is not None and len(given) > 1:
+        raise PairsError(
+            f"{lab['descriptors']} takes one file with {lab['image_dir']} (the missing "
+            f"descriptors are written there); several files are for reading only, without "
+            f"{lab['image_dir']}"
+        )
+    ext = extraction_conf(extract_conf or "megaloc")
+    if ext["device"] == "auto":
+        ext["device"] = conf["device"]
+    default_h5 = f"{ext['output']}.h5"
+    paths = resolve_descriptors(
+        given, default_h5, must_exist=image_dir is None, label=lab["descriptors"]
+    )
+    if output is None:  # beside the descriptors, else here
+        output = (paths[0].parent if paths else Path.cwd()) / output_name(conf)
+    else:
+        output = resolve_output(output, output_name(conf))
+    if image_dir is not None and not paths:
+        paths = [output.parent / default_h5]
+    db_files = selection.get("db_descriptors")
+    db_paths = [] if db_files is None else paths_of(db_files)
+    check_output(output, [*paths, *db_paths], overwrite=overwrite, labels=lab)
+    retrieval = int(conf["num"]) > 0  # else sequential pairs only: names, no descriptors
+    failed: dict[str, str] = {}
+    ret = None
+    if image_dir is not None:
+        from .io.images import list_images
+
+        names = list_images(image_dir, image_list)
+        if retrieval:
+            failed = _complete(ext, Path(image_dir), paths[0], names, weights)
+            keep = set(names) - set(failed)
+            if selection.get("query_pool") is not None:
+                keep &= set(selection["query_pool"])
+            selection["query_pool"] = [n for n in names if n in keep]
+            selection["unreadable"] = sorted({*failed, *selection.get("unreadable", ())})
+        else:
+            pool = selection.get("query_pool")
+            names = names if pool is None else [n for n in names if n in set(pool)]
+            queries = select_names(
+                names, selection.get("query_prefix"), selection.get("query_list"), "query",
+                str(image_dir),
+            )  # fmt: skip
+            ret = names_only(queries)
+    if ret is None:
+        ret = retrieve(conf, paths, **selection)
+    pairs = build_pairs(ret, conf)
+    if not pairs:
+        raise PairsError(
+            f"no pair found (a single image, or {lab['min_score']} too high); nothing written "
+            f"to {output}"
+        )
+    write_pairs(output, pairs, overwrite=overwrite, check=False)
+    logger.info("Wrote %d pairs for %d query(s) to %s", len(pairs), len(ret.query_names), output)
+    first = paths[0] if paths and paths[0].is_file() else None
+    return PairsReport(output, first, len(pairs), len(ret.query_names), failed)
+
+
+def _complete(
+    ext: Mapping[str, Any], image_dir: Path, h5: Path, names: list[str], weights: Any
+) -> dict[str, str]:
+    """Extract the descriptors of ``names`` missing from ``h5``; the unreadable images."""
+    from .extract import run as extract_run
+
+    h5.parent.mkdir(parents=True, exist_ok=True)
+    report = extract_run(ext, image_dir, h5, image_list=names, weights=weights)
+    if report.failed:
+        logger.error("%d image(s) could not be read and get no pairs", len(report.failed))
+    return dict(report.failed)
+
+
 def main(
     conf: str | Mapping[str, Any] | None,
-    descriptors: str | Path | Sequence[str | Path],
-    output: str | Path,
+    descriptors: str | Path | Sequence[str | Path] | None,
+    output: str | Path | None = None,
     *,
     overwrite: bool = False,
     **kwargs: Any,
 ) -> Path:
     """Write the pairs of :func:`retrieve` to ``output``; returns the pairs file.
 
-    ``output`` may be a folder (existing, or ending with ``/``): the file is
-    then ``output/<output_name(conf)>``, e.g. ``pairs-megaloc-top20.txt``.
-    ``kwargs``: :func:`retrieve`'s selection arguments, and conf keys (e.g.
-    ``num=5``) merged strictly onto ``conf`` like hloc's ``num_matched``.
+    ``descriptors``: one or several HDF5 files; a folder means the extraction
+    preset's file in it (``global-feats-megaloc.h5``). ``output`` may be a folder
+    (existing, or ending with ``/``): the file is then ``output/<output_name(conf)>``,
+    e.g. ``pairs-megaloc-top20.txt``; None puts that name beside the descriptors.
+    A pairs file never replaces a descriptor file (an input, any .h5/.hdf5 name, any
+    HDF5 file) and replaces another file only with ``overwrite``.
+    ``kwargs``: :func:`retrieve`'s selection arguments, :func:`run`'s extraction
+    arguments (``image_dir``, ...), and conf keys (e.g. ``num=5``) merged strictly
+    onto ``conf`` like hloc's ``num_matched``.
     """
-    conf = get_conf(conf)
-    selection, overrides = _split_kwargs(kwargs)
-    if overrides:
-        conf = get_conf({**conf, **overrides})
-    output = resolve_output(output, output_name(conf))
-    if output.exists() and not overwrite:
-        raise PairsError(f"pairs file {output} exists; pass --overwrite or another --output")
-    ret = retrieve(conf, descriptors, **selection)
-    pairs = build_pairs(ret, conf)
-    if not pairs:
-        raise PairsError(
-            f"no pair found (min_score too high, or a single image?); nothing written to {output}"
-        )
-    output.parent.mkdir(parents=True, exist_ok=True)
-    write_pairs(output, pairs, overwrite=overwrite, check=False)
-    logger.info("Wrote %d pairs to %s", len(pairs), output)
-    return output
+    return run(conf, descriptors, output, overwrite=overwrite, **kwargs).output
 
 
 def _split_kwargs(kwargs: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -339,6 +345,11 @@ def _split_kwargs(kwargs: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, 
     if unknown:
         raise TypeError(
             f"pairs.main() got unexpected keyword argument(s) {', '.join(unknown)}; accepted: "
-            f"overwrite, {', '.join(params)} and the conf keys {', '.join(default_conf)}"
+            f"{', '.join(_RUN_ARGS)}, {', '.join(params)} and the conf keys "
+            f"{', '.join(default_conf)}"
         )
     return selection, overrides
+
+
+#: keyword arguments of :func:`run` besides the selection and the conf keys
+_RUN_ARGS = ("overwrite", "image_dir", "image_list", "extract_conf", "weights", "labels")

@@ -62,6 +62,19 @@ def test_recall_counts_queries_without_positive_as_misses_and_drops_self() -> No
     assert got_s.tolist() == [[0.8, 0.7], [0.6, 0.5], [0.4, 0.3]]
 
 
+def test_drop_self_keeps_the_order_of_long_rankings() -> None:
+    """21 entries (numpy's default sort is not stable from 17): the 20 kept stay in order."""
+    want = [i for i in range(21) if i != 3]
+    got_i, got_s = drop_self(np.arange(21)[None], -np.arange(21.0)[None], np.array([3]), 20)
+    assert got_i.tolist() == [want]
+    assert got_s.tolist() == [[-float(i) for i in want]]
+    # the query's own entry last or absent: the first 20 as they are
+    got_i, _ = drop_self(np.arange(21)[None], -np.arange(21.0)[None], np.array([20]), 20)
+    assert got_i.tolist() == [list(range(20))]
+    got_i, _ = drop_self(np.arange(30)[None], -np.arange(30.0)[None], np.array([-1]), 25)
+    assert got_i.tolist() == [list(range(25))]
+
+
 def test_recall_ns_not_smaller_than_the_database_are_left_out() -> None:
     assert split_recall_ns([1, 5, 10, 20], 25) == ([1, 5, 10, 20], {})
     kept, left = split_recall_ns([1, 5, 10, 20], 12)
@@ -277,10 +290,16 @@ def test_one_folder_as_queries_and_database_never_retrieves_itself(
     gt = load_ground_truth(lund, names, lund, names, positive_dist=25.0)
     own = {n: i for i, n in enumerate(names)}
     hits = 0
-    for q, rank, d, _, flag in rows:
-        is_pos = own[d] in gt.positives[own[q]] and own[d] != own[q]
-        assert flag == ("1" if is_pos else "0") or flag == "-"
+    last: dict[str, float] = {}
+    for q, rank, d, score, flag in rows:
+        others = set(gt.positives[own[q]].tolist()) - {own[q]}
+        is_pos = own[d] in others
+        # "-" only for a query whose sole positive would have been itself
+        assert flag == ("-" if not others else "1" if is_pos else "0"), (q, d)
         hits += rank == "1" and is_pos
+        # best first: a query's scores never increase down its ranking
+        assert float(score) <= last.get(q, np.inf), (q, rank)
+        last[q] = float(score)
     assert res["recall"]["1"] == pytest.approx(100.0 * hits / 29, abs=1e-3)
     assert res["recall"]["1"] < 100.0
     # a complete predictions folder is not replaced without --overwrite ...
@@ -314,6 +333,42 @@ def test_one_folder_as_queries_and_database_never_retrieves_itself(
     with pytest.raises(EvaluationError, match="already exists"):
         evaluate(conf, lund, lund, **again)
     assert (preds / "mine.txt").read_text() == "a file of the user's"
+
+
+def test_one_utm_folder_as_both_leaves_out_itself_and_the_n_it_makes_trivial(
+    tmp_path: Path, data_dir: Path, fill_rule_model
+) -> None:
+    """3 UTM-named photos as queries and database: each query ranks the 2 others, so R@2
+    would be 100% whatever the model; the photo 500 m from the others has no positive
+    once itself (0 m away) is left out."""
+    src = sorted((data_dir / "lund" / "images").glob("*.jpg"))[:3]
+    folder = tmp_path / "set"
+    folder.mkdir()
+    e0, n0 = 387000.0, 6173000.0
+    names = [utm_name(e0, n0), utm_name(e0 + 10.0, n0), utm_name(e0 + 500.0, n0)]
+    for p, n in zip(src, names, strict=True):
+        shutil.copy(p, folder / n)
+    conf = {
+        "extract": PRESET,
+        "extract_overrides": {"device": "cpu", "num_workers": 0},
+        "recall_at": [1, 2],
+    }
+    res = evaluate(conf, folder, folder, cache_dir=tmp_path / "cache", model=fill_rule_model)
+    assert res["ground_truth"] == "utm-names"
+    assert res["num_self_matches"] == 3 and res["num_database"] == 3
+    assert res["num_without_positive"] == 1
+    assert res["queries_without_positive"] == [names[2]]
+    assert list(res["recall"]) == ["1"]
+    assert res["recall_left_out"]["N"] == [2]
+    assert "not smaller than the 2 database image(s)" in res["recall_left_out"]["reason"]
+    # the far photo is a miss; the two 10 m apart count when each is the other's nearest
+    # descriptor (from the cached descriptors: one file, the folder being both sets)
+    (cached,) = (tmp_path / "cache").glob("*.h5")
+    x = read_descriptors(cached, names)[1]
+    sims = x @ x.T
+    np.fill_diagonal(sims, -np.inf)
+    hits = sum(int(np.argmax(sims[i])) == 1 - i for i in (0, 1))
+    assert res["recall"]["1"] == pytest.approx(100.0 * hits / 3, abs=1e-3)
 
 
 def test_every_help_text_reads_as_written() -> None:

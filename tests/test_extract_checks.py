@@ -45,9 +45,16 @@ def test_output_folder_refused(tmp_path: Path, data_dir: Path, capsys) -> None:
         "notes.txt"
     ]
     assert not (tmp_path / "new").exists() and not journal_dir(victim).exists()
-    with pytest.raises(ExtractError, match="not a folder"):
+    # the Python API takes a folder as hloc's export_dir: the preset's file goes in it, and
+    # nothing of the folder is touched (here the weights are missing: nothing is written)
+    from megaloc_sfm.errors import WeightsError
+
+    with pytest.raises(WeightsError):
         extract_main(None, imgs, victim, overwrite=True, weights=no)
-    assert (victim / "notes.txt").exists()
+    assert sorted(os.listdir(victim)) == ["notes.txt"]
+    with pytest.raises(ExtractError, match=r"^output must be an HDF5 file path"):
+        extract_main(None, imgs, victim / "notes.txt", overwrite=True, weights=no)
+    assert (victim / "notes.txt").read_text() == "x\n"
 
 
 def test_bad_device_and_sizes_refused_before_loading(

@@ -136,3 +136,72 @@ def test_gps_ground_truth_from_lund_exif(data_dir: Path) -> None:
                 expect.append(di)
         assert sorted(gt.positives[qi].tolist()) == expect
     assert sum(len(p) > 0 for p in gt.positives) >= len(queries) - 1
+
+
+def test_a_database_image_exactly_at_the_radius_is_a_positive(tmp_path: Path) -> None:
+    e0, n0 = 387000.0, 6173000.0
+    # 25 m east, 15 m east + 20 m north (a 3-4-5 triangle: 25 m), and 25.01 m east
+    db = [utm_name(e0 + 25.0, n0), utm_name(e0 + 15.0, n0 + 20.0), utm_name(e0 + 25.01, n0)]
+    gt = load_ground_truth(tmp_path, [utm_name(e0, n0)], tmp_path, db, positive_dist=25.0)
+    assert gt.positives[0].tolist() == [0, 1]
+    near = positives_within([[0.0, 0.0]], [[3.0, 4.0], [5.0, 0.0], [0.0, -5.5]], 5.0)
+    assert near[0].tolist() == [0, 1]  # both exactly 5 m, in distance order (ties: as given)
+
+
+def test_local_plane_across_the_antimeridian() -> None:
+    # 0.002 degrees of longitude on the equator: the WGS84 equatorial radius x the angle
+    expect = 6378137.0 * math.radians(0.002)  # 222.64 m
+    xy = latlon_to_local([0.0, 0.0], [179.999, -179.999], origin=(0.0, 179.999))
+    assert float(np.hypot(*(xy[1] - xy[0]))) == pytest.approx(expect, abs=0.01)
+    assert xy[1, 0] == pytest.approx(expect, abs=0.01)  # east of the origin, not 40,000 km west
+    xy = latlon_to_local([0.0], [-179.999], origin=(0.0, 179.999))
+    assert xy[0].tolist() == [pytest.approx(expect, abs=0.01), pytest.approx(0.0, abs=1e-9)]
+
+
+def test_default_origin_across_the_antimeridian(tmp_path: Path) -> None:
+    """The default origin averages longitudes on the circle: points either side of 180 (UTM
+    zones 60 and 1 in Fiji) are metres apart, not the 40,000 km of an arithmetic mean near 0."""
+    expect = 6378137.0 * math.radians(0.002)
+    xy = latlon_to_local([0.0, 0.0], [179.999, -179.999])
+    assert float(np.hypot(*(xy[1] - xy[0]))) == pytest.approx(expect, abs=0.5)
+    # the same through UTM names of zones 60 and 1 (Fiji, -16 degrees), 22 m apart
+    q = "@821089.29@8228746.14@60@L@-16.0@179.9999@.jpg"
+    d = "@178910.71@8228746.14@1@L@-16.0@-179.9999@.jpg"
+    gt = load_ground_truth(tmp_path, [q], tmp_path, [d], positive_dist=25.0)
+    assert gt.positives[0].tolist() == [0]
+
+
+def test_one_zone_in_both_hemispheres_is_not_one_grid(tmp_path: Path) -> None:
+    """Zone 33 north (band N) and south (band M, false northing 10,000 km) of the equator:
+    the northings are of two grids, so distances come from the lat/lon fields."""
+    # 0.0001 degrees either side of the equator on zone 33's central meridian (15 E): northings
+    # of 0.9996 x 11.06 m of meridian arc, and 10,000 km (the false northing) minus that
+    q = "@500000.00@11.05@33@N@0.0001@15.0@.jpg"
+    d = "@500000.00@9999988.95@33@M@-0.0001@15.0@.jpg"
+    # 0.0002 degrees of latitude at the equator: the meridian radius of curvature a(1 - e^2)
+    f = 1 / 298.257223563
+    expect = 6378137.0 * (1 - f * (2 - f)) * math.radians(0.0002)  # 22.11 m
+    assert expect == pytest.approx(22.11, abs=0.01)
+    gt = load_ground_truth(tmp_path, [q], tmp_path, [d], positive_dist=25.0)
+    assert gt.positives[0].tolist() == [0]
+    assert float(np.hypot(*(gt.query_xy[0] - gt.db_xy[0]))) == pytest.approx(expect, abs=0.05)
+    assert (
+        load_ground_truth(tmp_path, [q], tmp_path, [d], positive_dist=20.0).positives[0].size == 0
+    )
+    # without lat/lon fields nothing can join the two grids: refused
+    with pytest.raises(GroundTruthError, match="several zones"):
+        load_ground_truth(
+            tmp_path, ["@500000@11@33@N@.jpg"], tmp_path, ["@500000@9999989@33@M@.jpg"]
+        )
+
+
+def test_utm_zone_exceptions_and_names_that_are_not_utm() -> None:
+    # Svalbard (72-84 N, 0-42 E): only the odd zones 31, 33, 35, 37, split at 9, 21 and 33 E
+    assert utm_zone(78.0, 20.0) == (33, "X")
+    assert utm_zone(78.0, 8.0) == (31, "X")
+    assert utm_zone(78.0, 21.0) == (35, "X")
+    assert utm_zone(78.0, 40.0) == (37, "X")
+    assert utm_zone(70.0, 20.0) == (34, "W")  # south of 72 N: the regular 6-degree zone
+    # the fields follow the first '@' of the file name: a name with text before it is not one
+    assert parse_utm_name("img@1@2@33@U@.jpg") is None
+    assert parse_utm_name("sub/@1@2@33@U@.jpg")[:4] == (1.0, 2.0, 33, "U")

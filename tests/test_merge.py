@@ -247,3 +247,26 @@ def test_merge_inputs_may_surround_options(sharded, tmp_path: Path) -> None:
     link.symlink_to(target)
     assert merge_cli([argv[0], "--output", str(link), "--overwrite", argv[3]]) == 0
     assert link.is_symlink() and len(list_names(target)) == len(SOURCES)
+
+
+def test_duplicate_tolerance_default_and_atol_option(tmp_path: Path, capsys) -> None:
+    """A name in two inputs: equal within --atol (default 1e-5) is one entry, else refused."""
+    from conftest import unit, write_h5
+
+    v = unit(2, 16, seed=3)
+    first = write_h5(tmp_path / "first.h5", {"x.jpg": v[0], "y.jpg": v[1]})
+    near = write_h5(tmp_path / "near.h5", {"x.jpg": v[0] + 5e-6})  # float32 noise
+    far = write_h5(tmp_path / "far.h5", {"x.jpg": v[0] + 1e-4})
+    target = tmp_path / "m.h5"
+    merge(None, [first, near], target)
+    names, got = read_descriptors(target)
+    assert names == ["x.jpg", "y.jpg"]
+    np.testing.assert_array_equal(got[0], v[0])  # the first input's entry is kept
+    with pytest.raises(MergeError, match=r"'x\.jpg' is in .* with different descriptors"):
+        merge(None, [first, far], tmp_path / "m2.h5")
+    assert not (tmp_path / "m2.h5").exists()
+    assert merge_cli(["--output", str(tmp_path / "m2.h5"), str(first), str(far)]) == 1
+    assert "different descriptors" in capsys.readouterr().err
+    argv = ["--output", str(tmp_path / "m3.h5"), str(first), str(far), "--atol", "1e-3"]
+    assert merge_cli(argv) == 0
+    np.testing.assert_array_equal(read_descriptors(tmp_path / "m3.h5", ["x.jpg"])[1][0], v[0])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -91,7 +92,9 @@ def test_bf16_agrees_and_falls_back_to_fp32_when_uncertain():
     g = torch.Generator().manual_seed(2)
     base = torch.nn.functional.normalize(torch.randn(300, 256, generator=g), dim=1)
     # near-duplicates: scores differ by less than bfloat16 can tell apart
-    d = torch.nn.functional.normalize(base.repeat(3, 1) + 1e-4 * torch.randn(900, 256), dim=1)
+    d = torch.nn.functional.normalize(
+        base.repeat(3, 1) + 1e-4 * torch.randn(900, 256, generator=g), dim=1
+    )
     q = base[:40]
     want_v, want_i = topk(q, d, 10)
     stats = TopkStats()
@@ -175,3 +178,95 @@ def test_faiss_ivf_too_large_or_untrainable_is_a_user_error():
     # PQ8 (8 bits) needs 256 training points: faiss's RuntimeError becomes a UserError
     with pytest.raises(UserError, match=r"--faiss-factory 'IVF2,PQ8' cannot be built on 29"):
         faiss_topk(d, d, 3, factory="IVF2,PQ8")
+
+
+# ----------------------------------------------------------------------------- bf16 certification
+
+
+def _packed_band(nq: int, nd: int, lo: float, hi: float, dim: int = 256, seed: int = 5):
+    """Unit queries and database vectors whose every inner product lies in ``[lo, hi]``.
+
+    ``q_i = a u + b g_i`` and ``d_j = c u + e h_j`` with ``u`` orthogonal to the unit
+    vectors ``g_i``, ``h_j``: ``q_i . d_j = a c + b e (g_i . h_j)``, and ``|g_i . h_j| <= 1``.
+    A random rotation spreads every vector over all coordinates.
+    """
+    rng = np.random.default_rng(seed)
+    rot, _ = np.linalg.qr(rng.standard_normal((dim, dim)))
+    centre, half = (lo + hi) / 2, (hi - lo) / 2
+
+    def sphere(n: int) -> np.ndarray:
+        x = rng.standard_normal((n, dim - 1))
+        return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+    e = math.sqrt(1 - centre**2)  # db: c ~ centre, e ~ sqrt(1 - centre^2)
+    b = 0.9 * half / e  # a touch inside the band: float32 rounding stays within it
+    a = math.sqrt(1 - b * b)
+    c = centre / a
+    e = math.sqrt(1 - c * c)
+    q = np.hstack([np.full((nq, 1), a), b * sphere(nq)]) @ rot.T
+    d = np.hstack([np.full((nd, 1), c), e * sphere(nd)]) @ rot.T
+    return torch.from_numpy(q).float(), torch.from_numpy(d).float()
+
+
+def _sets(idx: torch.Tensor) -> list[set[int]]:
+    return [set(r) for r in idx.tolist()]
+
+
+def test_bf16_scores_packed_closer_than_bf16_resolves_equal_the_fp32_sets():
+    """Scores of 200 entries within 0.002 of each other: bfloat16 (a step of 2**-8 at 0.5)
+    cannot order them, so no query may be certified from its bfloat16 candidates."""
+    q, d = _packed_band(64, 200, 0.5, 0.502)
+    exact = q.double() @ d.double().T
+    assert exact.min() >= 0.5 and exact.max() <= 0.502
+    for k in (1, 10):
+        want_v, want_i = topk(q, d, k)
+        got_v, got_i = topk(q, d, k, precision="bf16", margin=0)
+        # the same partners; their order may differ by one float32 rounding step of a tie
+        assert _sets(got_i) == _sets(want_i), k
+        assert torch.allclose(got_v, want_v, atol=1e-6)
+        # every returned score is the exact float32 one of that partner (no bf16 score)
+        assert torch.allclose(got_v.double(), exact.gather(1, got_i), atol=1e-6)
+
+
+def test_bf16_underestimate_within_the_tolerance_is_not_certified():
+    """bfloat16 input rounding shifts a score by up to ~1e-3 (BF16_ABS_TOL) even where the
+    relative allowance is nothing (scores near 0): a candidate whose exact score beats its
+    bfloat16 one by 5e-4 does not prove that nothing left out is better."""
+    q = torch.full((1, 4), 0.5)  # unit, and exact in bfloat16
+    # unit vectors at exact inner products 0.0100 (A) and 0.0102 (X) with q, picked so that
+    # bfloat16 rounding of their components loses 4.8e-4 (A) and 8.0e-4 (X) of the score
+    a = [-0.761249483, 0.589829087, -0.0690319613, 0.26045239]
+    x = [-0.263098806, -0.0222481452, 0.817532599, -0.511785626]
+    d = torch.tensor([a, x])
+    assert torch.allclose(d.double().norm(dim=1), torch.ones(2, dtype=torch.float64), atol=1e-6)
+    exact = (q.double() @ d.double().T)[0]
+    assert exact.tolist() == pytest.approx([0.0100, 0.0102], abs=1e-7)
+    # the premise, from bfloat16 arithmetic done here: A ranks first in bfloat16
+    halves = (q.bfloat16().double() @ d.bfloat16().double().T)[0]  # exact sum of the products
+    assert halves[0] > halves[1]
+    assert 4e-4 < exact[0] - halves[0] < 1e-3 and 4e-4 < exact[1] - halves[1] < 1e-3
+    stats = TopkStats()
+    v, i = topk(q, d, 1, precision="bf16", margin=0, stats=stats)
+    assert i.tolist() == [[1]]  # X, as float32 says
+    assert v.item() == pytest.approx(0.0102, abs=1e-6)
+    assert stats.recomputed == 1
+
+
+def test_bf16_fallback_keeps_the_exclusions():
+    """Queries that are database entries, excluded from their own ranking: where bfloat16
+    cannot decide (all scores within 2e-4 of 0.999) the float32 recomputation must exclude
+    them too, although each scores 1.0 against itself."""
+    g = torch.Generator().manual_seed(6)
+    u = torch.nn.functional.normalize(torch.randn(256, generator=g), dim=0)
+    h = torch.randn(200, 256, generator=g, dtype=torch.float64)
+    h -= (h @ u.double())[:, None] * u.double()  # orthogonal to u
+    h = torch.nn.functional.normalize(h, dim=1)
+    d = (math.sqrt(1 - 1e-3) * u.double() + math.sqrt(1e-3) * h).float()  # d_i.d_j ~ 0.999
+    q = d[:40]
+    stats = TopkStats()
+    v, i = topk(q, d, 5, exclude=torch.arange(40), precision="bf16", margin=0, stats=stats)
+    assert stats.recomputed == 40
+    assert not (i == torch.arange(40)[:, None]).any()
+    want_v, want_i = topk(q, d, 5, exclude=torch.arange(40))
+    assert _sets(i) == _sets(want_i)
+    assert torch.allclose(v, want_v, atol=1e-6)

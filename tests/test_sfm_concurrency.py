@@ -9,7 +9,6 @@ import contextlib
 import fcntl
 import json
 import os
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -104,20 +103,32 @@ def test_a_forked_child_does_not_keep_the_lock(tmp_path: Path) -> None:
     a worker still alive must not keep the next run out."""
     from megaloc_sfm.colmap.folder_lock import hold_outputs
 
-    with hold_outputs(tmp_path) as lock:
-        pid = os.fork()
-        if pid == 0:  # the child: outlive the parent's lock for a while
-            time.sleep(3)
-            os._exit(0)
-        assert not _free(lock)
-    try:  # the child, alive for 3 s, lets go of its copy as soon as it starts
-        deadline = time.monotonic() + 2.0
-        while not _free(lock) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert _free(lock)
+    started_r, started_w = os.pipe()  # the child says it runs
+    release_r, release_w = os.pipe()  # the parent lets it end (EOF once closed)
+    pid = -1
+    try:
+        with hold_outputs(tmp_path) as lock:
+            pid = os.fork()
+            if pid == 0:  # the child: alive until the parent has checked the lock
+                try:
+                    os.close(started_r)
+                    os.close(release_w)
+                    os.write(started_w, b"1")
+                    os.read(release_r, 1)
+                finally:
+                    os._exit(0)
+            os.close(started_w)
+            os.close(release_r)
+            # fork has returned in the child, so its at-fork handlers have run
+            assert os.read(started_r, 1) == b"1"
+            assert not _free(lock)  # the parent holds it
+        assert _free(lock)  # the parent let go, and the child, still waiting, holds no copy
         assert os.waitpid(pid, os.WNOHANG) == (0, 0)  # still running
     finally:
-        os.waitpid(pid, 0)
+        os.close(release_w)
+        os.close(started_r)
+        if pid > 0:
+            os.waitpid(pid, 0)
 
 
 def test_a_run_that_got_the_lock_late_reads_the_state_again(

@@ -63,7 +63,11 @@ def test_bad_values_are_named() -> None:
 def test_shipped_configs_are_valid() -> None:
     from megaloc_sfm.colmap import localize
 
-    for path in sorted((ROOT / "configs").glob("sfm*.yaml")):
+    shipped = sorted((ROOT / "configs").glob("sfm*.yaml"))
+    assert [p.name for p in shipped] == [
+        "sfm.yaml", "sfm_exhaustive.yaml", "sfm_global.yaml", "sfm_sequential.yaml",
+    ]  # fmt: skip
+    for path in shipped:
         sfm.check_conf(merge_conf(sfm.default_conf, load_yaml(path), path.name))
     path = ROOT / "configs" / "localize.yaml"
     localize.check_conf(merge_conf(localize.default_conf, load_yaml(path), path.name))
@@ -85,6 +89,10 @@ def test_shipped_configs_are_valid() -> None:
         ({"matching": {"device": "cuda:0"}}, "'matching.device' must be auto, cpu or cuda"),
         ({"descriptors": {"conf": {"device": "tpu"}}}, "--device 'tpu'"),
         ({"pairs": {"device": "cuda:x"}}, "--device 'cuda:x'"),
+        # --num would be silently overridden; COLMAP matches each unordered pair once
+        ({"pairs": {"num": 5}}, "option 'pairs.num' is megaloc-sfm's own: set num_pairs"),
+        ({"pairs": {"unique": False}}, "option 'pairs.unique' is megaloc-sfm's own"),
+        ({"retrieval": "file"}, "retrieval file needs option 'pairs_file'"),
     ],
 )
 def test_check_conf_rejects(override: dict, message: str) -> None:

@@ -182,3 +182,25 @@ def test_a_full_disk_is_refused_before_sift(
     assert "up to 1999 features each" in capsys.readouterr().err
     # the estimate is an upper bound: the check can be switched off
     assert _run(small_images, out, *argv, "check_disk_space=false") == 0
+
+
+def test_settings_the_retrieval_does_not_read_rerun_nothing(
+    small_images: Path, tmp_path: Path
+) -> None:
+    """--num and sequential_overlap mean nothing to exhaustive pairs: no stage reruns."""
+    out = tmp_path / "out"
+    assert _run(small_images, out) == 0
+    assert _run(small_images, out, "--num", "3", "--set", "sequential_overlap=2") == 0
+    assert _summary(out)["skipped"] == ALL_STAGES
+
+
+def test_a_rerun_without_a_model_leaves_no_plot_of_the_old_one(
+    small_images: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    assert _run(small_images, out) == 0 and (out / "sfm-topdown.png").is_file()
+    no_model = "matching.verification.min_num_inliers=100000"  # no pair is verified
+    assert _run(small_images, out, "--set", no_model) == 1
+    assert "no model could be built" in capsys.readouterr().err
+    assert _summary(out)["models"] == [] and "plot" not in _summary(out)
+    assert not (out / "sfm-topdown.png").exists()

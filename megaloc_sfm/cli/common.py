@@ -6,10 +6,34 @@ import argparse
 import logging
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from ..errors import UserError
 
 logger = logging.getLogger("megaloc_sfm")
+
+
+class EmptyValueError(UserError):
+    """An option given an empty string (``--images ""``): refused while the command line is
+    parsed, before any work (exit status 2, as argparse's own refusals)."""
+
+    exit_code = 2
+
+
+def nonempty(option: str, what: str, convert: Callable[[str], Any] = str) -> Callable[[str], Any]:
+    """An argparse ``type=`` refusing an empty value, which a path would read as ``.``.
+
+    ``megaloc-extract --images ""`` then stops with ``--images is empty: give a folder``
+    instead of describing the working directory; other values become ``convert(text)``.
+    """
+
+    def parse(text: str) -> Any:
+        if not text.strip():
+            raise EmptyValueError(f"{option} is empty: give {what}")
+        return convert(text)
+
+    parse.__name__ = getattr(convert, "__name__", "value")  # argparse's "invalid X value"
+    return parse
 
 
 def add_common_args(parser: argparse.ArgumentParser, weights: bool = True) -> None:
@@ -18,6 +42,7 @@ def add_common_args(parser: argparse.ArgumentParser, weights: bool = True) -> No
         parser.add_argument(
             "--weights",
             default=None,
+            type=nonempty("--weights", "a checkpoint file, or leave the option out"),
             help="MegaLoc checkpoint (.safetensors, .pt/.pth/.ckpt). Default: $MEGALOC_WEIGHTS, "
             "then the Hugging Face hub (gberton/MegaLoc, model.safetensors).",
         )
@@ -55,6 +80,13 @@ def setup_logging(verbose: bool = False) -> None:
         logging.getLogger(name).setLevel(logging.INFO if verbose else logging.WARNING)
 
 
+def _parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    try:  # positional lists may be split by options (``a.h5 --atol 1e-4 b.h5``, overrides)
+        return parser.parse_intermixed_args(argv)
+    except TypeError:  # parsers with sub-commands cannot be parsed intermixed
+        return parser.parse_args(argv)
+
+
 def run(
     parser: argparse.ArgumentParser,
     body: Callable[[argparse.Namespace], int | None],
@@ -62,14 +94,16 @@ def run(
 ) -> int:
     """Parse ``argv``, set up logging and call ``body(args)``.
 
-    A :class:`UserError` is printed as one line on stderr and becomes the exit
+    A :class:`UserError` (also one raised while parsing, as for an empty path: see
+    :func:`nonempty`) is printed as one line on stderr and becomes the exit
     status (``exit_code``, 2 for weights problems); Ctrl-C exits 130; an OSError
     (a path that cannot be written, a full disk) is printed as one line, exit 1.
     """
-    try:  # positional lists may be split by options (``a.h5 --atol 1e-4 b.h5``, overrides)
-        args = parser.parse_intermixed_args(argv)
-    except TypeError:  # parsers with sub-commands cannot be parsed intermixed
-        args = parser.parse_args(argv)
+    try:
+        args = _parse(parser, argv)
+    except UserError as err:  # an empty --images "" (see nonempty)
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        return err.exit_code
     setup_logging(getattr(args, "verbose", False))
     try:
         code = body(args)

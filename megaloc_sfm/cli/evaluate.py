@@ -7,7 +7,7 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from .common import add_common_args, run
+from .common import add_common_args, nonempty, run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,11 +18,21 @@ def build_parser() -> argparse.ArgumentParser:
         "(@east@north@zone@letter@lat@lon@...@.jpg), GPS in EXIF. Recall@N for N not "
         "smaller than the database is left out (it would be 100% whatever the ranking).",
     )
-    p.add_argument("--database", required=True, type=Path, help="folder of database images")
-    p.add_argument("--queries", required=True, type=Path, help="folder of query images")
+    p.add_argument(
+        "--database",
+        required=True,
+        type=nonempty("--database", "a path", Path),
+        help="folder of database images",
+    )
+    p.add_argument(
+        "--queries",
+        required=True,
+        type=nonempty("--queries", "a path", Path),
+        help="folder of query images",
+    )
     p.add_argument(
         "--ground-truth",
-        type=Path,
+        type=nonempty("--ground-truth", "a path", Path),
         default=None,
         help="text file, one line per query: 'query_name positive_db_name ...' (# comments)",
     )
@@ -39,13 +49,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="queries with no positive in the database: count them as misses (default, as the "
         "evaluation behind the paper's tables does) or skip them",
     )
-    p.add_argument("--output", type=Path, default=None, help="write the results as JSON here")
     p.add_argument(
-        "--conf", default="megaloc", help="extraction preset of megaloc-extract (default megaloc)"
+        "--output",
+        type=nonempty("--output", "a path", Path),
+        default=None,
+        help="write the results as JSON here",
+    )
+    p.add_argument(
+        "--conf",
+        default="megaloc",
+        type=nonempty("--conf", "a preset name (e.g. megaloc)"),
+        help="extraction preset of megaloc-extract (default megaloc)",
     )
     p.add_argument(
         "--cache-dir",
-        type=Path,
+        type=nonempty("--cache-dir", "a path", Path),
         default=None,
         help="where descriptors are cached and reused (default: megaloc_eval_cache/ beside "
         "--output, else in the current folder)",
@@ -66,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--predictions-k", type=int, default=5, help="retrieved images per picture")
     p.add_argument(
         "--predictions-dir",
-        type=Path,
+        type=nonempty("--predictions-dir", "a path", Path),
         default=None,
         help="folder of the pictures (default: predictions/ beside --output, else ./predictions)",
     )
@@ -75,12 +93,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: how the library's messages name its arguments: the options that give them
+_LABELS = {
+    "output": "--output",
+    "predictions_dir": "--predictions-dir",
+    "database_dir": "--database",
+    "query_dir": "--queries",
+}
+
+
 def _body(args: argparse.Namespace) -> int:
     from ..evaluate import evaluate
     from ..evaluate import main as eval_main
     from ..recall import EvaluationError, format_recall_table
 
-    base = args.output.parent if args.output is not None else Path(".")
     overrides = {}
     if args.device is not None:
         overrides["device"] = args.device
@@ -99,11 +125,14 @@ def _body(args: argparse.Namespace) -> int:
             "k": args.predictions_k,
         },
     }
+    # the cache and the pictures default to megaloc_eval_cache/ and predictions/ beside
+    # --output (evaluate.main), else in the current folder (evaluate.evaluate)
     kwargs = {
         "ground_truth": args.ground_truth,
-        "cache_dir": args.cache_dir or base / "megaloc_eval_cache",
+        "cache_dir": args.cache_dir,
         "weights": args.weights,
-        "predictions_dir": args.predictions_dir or base / "predictions",
+        "predictions_dir": args.predictions_dir,
+        "labels": _LABELS,
     }
     if args.output is not None:
         path = eval_main(

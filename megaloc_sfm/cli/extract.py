@@ -7,7 +7,7 @@ import logging
 from collections.abc import Sequence
 
 from ..errors import UserError
-from .common import add_common_args, run
+from .common import add_common_args, nonempty, run
 
 logger = logging.getLogger(__name__)
 
@@ -24,12 +24,27 @@ def build_parser() -> argparse.ArgumentParser:
         "Under torchrun each process "
         "writes its shard FILE.rank{r}-of-{w}.h5 (join them with megaloc-merge).",
     )
-    p.add_argument("--images", required=True, help="image folder (searched recursively)")
-    p.add_argument("--output", required=True, help="descriptor file (.h5) to create or complete")
-    p.add_argument("--image-list", help="text file of image names (relative to --images) to use")
+    p.add_argument(
+        "--images",
+        required=True,
+        type=nonempty("--images", "a folder"),
+        help="image folder (searched recursively)",
+    )
+    p.add_argument(
+        "--output",
+        required=True,
+        type=nonempty("--output", "a descriptor file path (e.g. feats.h5)"),
+        help="descriptor file (.h5) to create or complete",
+    )
+    p.add_argument(
+        "--image-list",
+        type=nonempty("--image-list", "a text file of image names, or leave the option out"),
+        help="text file of image names (relative to --images) to use",
+    )
     p.add_argument(
         "--conf",
         default=None,
+        type=nonempty("--conf", "a preset name (e.g. megaloc), or leave the option out"),
         help=f"preprocessing preset: {', '.join(confs)}, or any megaloc-<N> (square N) / "
         "megaloc-max<N> (long side N). Default: megaloc (322x322)",
     )
@@ -70,7 +85,7 @@ def _body(args: argparse.Namespace) -> int:
             f"give --conf or --resize-max, not both (--resize-max {args.resize_max} is "
             f"--conf megaloc-max{args.resize_max})"
         )
-    conf = get_conf(args.conf or "megaloc")
+    conf = get_conf(args.conf if args.conf is not None else "megaloc")
     if args.resize_max is not None:
         conf["preprocessing"].update(resize=None, resize_max=args.resize_max)
         conf["output"] = f"global-feats-megaloc-max{args.resize_max}"

@@ -43,7 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="folder the query list's names are relative to (default: the list's folder)",
     )
     p.add_argument("--output", type=Path, help="pose file to write, e.g. poses.txt")
-    p.add_argument("--config", type=Path, default=None, help="YAML, e.g. configs/localize.yaml")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="YAML config: a file, or the bundled name localize",
+    )
     p.add_argument("--num", type=int, default=None, help="retrieved images per query (default 10)")
     p.add_argument("--ransac-threshold", type=float, default=None, help="px (default 12)")
     p.add_argument("--min-inliers", type=int, default=None, help="default 12")
@@ -73,9 +78,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    from ..colmap.localize import default_conf
+    from ..colmap.localize import default_conf, refuse_sfm_only
+    from ..config import load_config, parse_dotlist
     from .sfm import user_conf
 
+    # megaloc-sfm's camera keys get their own line, not the generic "unknown option"
+    refuse_sfm_only(load_config(args.config) if args.config else {}, f" in {args.config}")
+    refuse_sfm_only(parse_dotlist(list(args.set)), " (from --set)")
     conf = user_conf(default_conf, args.config, args.set)
     for key, value in {
         "num": args.num,
@@ -99,11 +108,16 @@ def _body(args: argparse.Namespace) -> int:
     pycolmap.logging.alsologtostderr = bool(args.verbose)
     if args.output is None:
         raise UserError("--output is required (the pose file to write)")
+    if not args.output.name or args.output.is_dir():  # "" reads as "."
+        raise UserError(f"--output must be a pose file (e.g. poses.txt), not {str(args.output)!r}")
+    if args.evaluate is not None and not Path(args.evaluate).is_file():
+        raise UserError(f"--evaluate: ground-truth pose file not found: {args.evaluate}")
     localize_args = (args.reference, args.reference_images, args.queries)
-    eval_path = args.output.with_name(args.output.stem + "_eval.json")
-    if args.evaluate is not None and not args.overwrite:
-        localize.check_free([eval_path])
-    if any(a is not None for a in localize_args):
+    eval_path = localize.eval_path(args.output)
+    localizing = any(a is not None for a in localize_args)
+    if args.evaluate is not None and not args.overwrite and not localizing:
+        localize.check_free([eval_path])  # a run checks it with its poses and log
+    if localizing:
         if any(a is None for a in localize_args):
             raise UserError("--reference, --reference-images and --queries go together")
         localize.main(
@@ -118,16 +132,22 @@ def _body(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
         )
         summary = json.loads(localize.log_path(args.output).read_text())["summary"]
-        print(f"localized {summary['localized']} of {summary['queries']} queries: {args.output}")
+        posed = summary.get("fallback_poses") or []
+        more = f" ({len(posed)} more with a fallback pose)" if posed else ""
+        print(
+            f"localized {summary['localized']} of {summary['queries']} queries{more}: {args.output}"
+        )
         if summary["failed"]:
             print("not localized: " + " ".join(summary["failed"]))
     elif args.evaluate is None:
         raise UserError("give --reference/--reference-images/--queries, or --evaluate GT_POSES")
     if args.evaluate is not None:
+        queried, localized = _run_log(args.output)
         result = pose_eval.evaluate_poses(
             pose_eval.read_poses(args.output),
             pose_eval.read_poses(args.evaluate),
-            queries=_queried(args.output),
+            queries=queried,
+            localized=localized,
         )
         eval_path.write_text(json.dumps(_finite(result), indent=2))
         print(f"{_evaluated_line(result)}; {pose_eval.format_recall(result)}")
@@ -135,18 +155,22 @@ def _body(args: argparse.Namespace) -> int:
     return 0
 
 
-def _queried(output: Path) -> list[str] | None:
-    """The queries of the run that wrote ``output`` (its ``_log.json``); None without one."""
+def _run_log(output: Path) -> tuple[list[str] | None, list[str] | None]:
+    """``(queries, localized)`` of the run that wrote ``output`` (its ``_log.json``): every
+    query, and those it localized (a fallback pose is no success); ``(None, None)`` without
+    a log (every ground-truth pose a query, every estimate localized)."""
     from ..colmap.localize import log_path
     from ..errors import UserError
 
     path = log_path(output)
     if not path.is_file():
         logger.info("no %s: every ground-truth pose counts as a query", path)
-        return None
+        return None, None
     try:
-        return [str(n) for n in json.loads(path.read_text())["queries"]]
-    except (ValueError, KeyError, TypeError) as err:
+        log = json.loads(path.read_text())["queries"]
+        ok = [str(n) for n, e in log.items() if isinstance(e, dict) and e.get("success") is True]
+        return [str(n) for n in log], ok
+    except (ValueError, KeyError, TypeError, AttributeError) as err:
         raise UserError(
             f"cannot read the query names from {path} ({type(err).__name__}: {err}); "
             "it is the log megaloc-localize wrote beside --output"
@@ -154,7 +178,8 @@ def _queried(output: Path) -> list[str] | None:
 
 
 def _evaluated_line(result: dict[str, Any]) -> str:
-    """``evaluated 1 query(ies) with a ground-truth pose (...left out): 1 localized``."""
+    """``evaluated 2 query(ies) with a ground-truth pose (...left out): 1 localized, 1
+    fallback pose(s), 0 without a pose``."""
     left = []
     if result["not_queried"]:
         left.append(f"{result['not_queried']} ground-truth pose(s) of no query")
@@ -163,7 +188,8 @@ def _evaluated_line(result: dict[str, Any]) -> str:
     note = f" ({' and '.join(left)} left out)" if left else ""
     return (
         f"evaluated {result['evaluated']} query(ies) with a ground-truth pose{note}: "
-        f"{result['localized']} localized"
+        f"{result['localized']} localized, {result['fallback']} fallback pose(s), "
+        f"{result['failed']} without a pose"
     )
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from .. import pairs as stage
 from ..config import ConfigError, parse_dotlist
 from ..errors import UserError
-from .common import add_common_args, add_set_arg, run
+from .common import add_common_args, add_set_arg, nonempty, run
 
 logger = logging.getLogger("megaloc_sfm.cli.pairs")
 
@@ -27,17 +27,27 @@ def build_parser() -> argparse.ArgumentParser:
         "descriptors that are missing.",
     )
     src = p.add_argument_group("inputs")
-    src.add_argument("--images", type=Path, help="image folder (searched recursively)")
-    src.add_argument("--image-list", type=Path, help="restrict --images to the names in this file")
+    src.add_argument(
+        "--images",
+        type=nonempty("--images", "a path", Path),
+        help="image folder (searched recursively)",
+    )
+    src.add_argument(
+        "--image-list",
+        type=nonempty("--image-list", "a path", Path),
+        help="restrict --images to the names in this file",
+    )
     src.add_argument(
         "--descriptors",
         nargs="+",
+        type=nonempty("--descriptors", "a descriptor file or folder"),
         help="query descriptors (hloc HDF5; several files, e.g. torchrun shards, are read as "
         "one). With --images: one file, completed there; default global-feats-<preset>.h5 "
         "next to --output. A folder means that default name in it",
     )
     src.add_argument(
         "--output",
+        type=nonempty("--output", "a pairs file or folder"),
         help="pairs file, or a folder (existing or ending with /) to hold "
         "pairs-megaloc-top<K>.txt (default: that name next to --descriptors, else here)",
     )
@@ -46,16 +56,38 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="replace an existing pairs file (and files in the --visualize folder)",
     )
-    src.add_argument("--conf", default=None, help="extraction preset (default megaloc)")
+    src.add_argument(
+        "--conf",
+        default=None,
+        type=nonempty("--conf", "a preset name (e.g. megaloc), or leave the option out"),
+        help="extraction preset (default megaloc)",
+    )
     src.add_argument("--resize-max", type=int, help="extraction: long side N (preset megaloc-maxN)")
     sel = p.add_argument_group("selection (hloc's pairs_from_retrieval)")
     sel.add_argument("--num", type=int, default=20, help="partners per query (default 20)")
     sel.add_argument("--query-prefix", nargs="+", help="queries: names starting with any of these")
-    sel.add_argument("--query-list", type=Path, help="queries: names listed in this file")
+    sel.add_argument(
+        "--query-list",
+        type=nonempty("--query-list", "a path", Path),
+        help="queries: names listed in this file",
+    )
     sel.add_argument("--db-prefix", nargs="+", help="database: names starting with any of these")
-    sel.add_argument("--db-list", type=Path, help="database: names listed in this file")
-    sel.add_argument("--db-model", type=Path, help="database: images of this COLMAP model")
-    sel.add_argument("--db-descriptors", type=Path, nargs="+", help="database descriptor file(s)")
+    sel.add_argument(
+        "--db-list",
+        type=nonempty("--db-list", "a path", Path),
+        help="database: names listed in this file",
+    )
+    sel.add_argument(
+        "--db-model",
+        type=nonempty("--db-model", "a path", Path),
+        help="database: images of this COLMAP model",
+    )
+    sel.add_argument(
+        "--db-descriptors",
+        type=nonempty("--db-descriptors", "a path", Path),
+        nargs="+",
+        help="database descriptor file(s)",
+    )
     sel.add_argument("--min-score", type=float, help="drop partners scoring below this")
     sel.add_argument(
         "--unique",
@@ -97,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_set_arg(p, "min_score=0.3", "pairs conf (they win over the options above)")
     p.add_argument(
         "--visualize",
-        type=Path,
+        type=nonempty("--visualize", "a path", Path),
         metavar="DIR",
         help="also draw retrieval rows for a sample of queries and the pair matrix in DIR "
         "(megaloc_sfm.viz; needs --images)",
@@ -160,25 +192,6 @@ def _preset(args: argparse.Namespace) -> str:
     )
 
 
-def _extract(
-    args: argparse.Namespace, descriptors: Path, names: list[str]
-) -> tuple[list[str], list[str]]:
-    """Complete ``descriptors`` with ``names`` of ``--images``; (usable names, unreadable ones).
-
-    ``names`` were listed once already: an --image-list that is a pipe cannot be read twice.
-    """
-    from ..extract import get_conf
-    from ..extract import run as extract_run
-
-    conf = get_conf(_preset(args))
-    if args.device != "auto":
-        conf["device"] = args.device
-    report = extract_run(conf, args.images, descriptors, image_list=names, weights=args.weights)
-    if report.failed:
-        logger.error("%d image(s) could not be read and get no pairs", len(report.failed))
-    return [n for n in names if n not in report.failed], sorted(report.failed)
-
-
 def _visualize(args: argparse.Namespace, pairs_path: Path, descriptors: Path | None) -> None:
     """Hook to megaloc_sfm.viz: retrieval rows for a sample of queries and the pair matrix."""
     from .. import viz
@@ -190,43 +203,19 @@ def _visualize(args: argparse.Namespace, pairs_path: Path, descriptors: Path | N
     logger.info("Drew %d picture(s) in %s", len(written), args.visualize)
 
 
-def _descriptor_path(args: argparse.Namespace) -> list[Path] | None:
-    """--descriptors; a folder (existing or ending with /) holds the preset's default file."""
-    if args.descriptors is None:
-        return None
-    if args.images is not None and len(args.descriptors) > 1:
-        raise UserError(
-            "--descriptors takes one file with --images (the missing descriptors are written "
-            "there); several files are for reading only, without --images"
-        )
-    if args.images is None and not any(Path(d).is_dir() for d in args.descriptors):
-        return [Path(d) for d in args.descriptors]
-    from ..extract import get_conf
-
-    default = f"{get_conf(_preset(args))['output']}.h5"
-    return [stage.resolve_output(d, default, "descriptor file") for d in args.descriptors]
-
-
-def _check_output(output: Path, descriptors: Sequence[Path | str | None]) -> None:
-    """Refuse a pairs ``output`` that would replace a descriptor file (before any work)."""
-    import os
-
-    if output.suffix.lower() in (".h5", ".hdf5"):
-        raise UserError(
-            f"--output {output} ends in {output.suffix}: a pairs file is text, and HDF5 names "
-            "are for descriptor files; give a .txt path"
-        )
-    real = os.path.realpath(output)
-    for d in descriptors:
-        if d is not None and os.path.realpath(d) == real:
-            raise UserError(f"--output {output} is the descriptor file {d}; give another --output")
+#: how the library's messages name its arguments: the options that give them
+_LABELS = {
+    "descriptors": "--descriptors",
+    "db_descriptors": "--db-descriptors",
+    "output": "--output",
+    "overwrite": "--overwrite",
+    "image_dir": "--images",
+    "image_list": "--image-list",
+    "min_score": "--min-score",
+}
 
 
 def body(args: argparse.Namespace) -> int:
-    if args.images is None and args.descriptors is None:
-        raise UserError("give --images DIR (extracts what is missing) or --descriptors FILE.h5")
-    if args.image_list is not None and args.images is None:
-        raise UserError("--image-list needs --images")
     if args.visualize is not None:
         if args.images is None:
             raise UserError("--visualize needs --images (the pictures to draw)")
@@ -234,58 +223,21 @@ def body(args: argparse.Namespace) -> int:
 
         check_picture_folder(args.visualize, [args.images], "--visualize")
     conf = _pairs_conf(args)
-    paths = _descriptor_path(args)
-    descriptors = paths[0] if paths else None
-    if args.output is None:
-        base = descriptors.parent if descriptors is not None else Path.cwd()
-        output = base / stage.output_name(conf)
-    else:
-        output = stage.resolve_output(args.output, stage.output_name(conf))
-    if args.images is not None and descriptors is None:
-        from ..extract import get_conf
-
-        descriptors = output.parent / f"{get_conf(_preset(args))['output']}.h5"
-    _check_output(output, [descriptors, *(paths or []), *(args.db_descriptors or [])])
-    if output.exists() and not args.overwrite:
-        raise UserError(f"pairs file {output} exists; pass --overwrite or another --output")
+    preset = _preset(args)
     if args.visualize is not None and not args.overwrite:
         from ..io.pictures import check_no_foreign_pictures
 
         # the pictures are rows/*.png and pair_matrix.png: other files cannot be drawn over
         check_no_foreign_pictures(args.visualize, "--visualize", ["rows", "pair_matrix.png"])
-    retrieval = int(conf["num"]) > 0  # else sequential pairs only: names, no descriptors
-    pool, failed = None, []
-    if args.images is not None:
-        from ..io.images import list_images
-
-        names = list_images(args.images, args.image_list)
-        if retrieval:
-            descriptors.parent.mkdir(parents=True, exist_ok=True)
-            pool, failed = _extract(args, descriptors, names)
-            paths = [descriptors]
-        else:
-            queries = stage._select(
-                names, args.query_prefix, args.query_list, "query", str(args.images)
-            )
-            ret = stage.names_only(queries)
-    if retrieval or args.images is None:
-        ret = stage.retrieve(
-            conf, paths, query_pool=pool, unreadable=failed, query_prefix=args.query_prefix,
-            query_list=args.query_list, db_prefix=args.db_prefix, db_list=args.db_list,
-            db_model=args.db_model, db_descriptors=args.db_descriptors,
-        )  # fmt: skip
-    pairs = stage.build_pairs(ret, conf)
-    if not pairs:
-        raise UserError(
-            f"no pair found (a single image, or --min-score too high); {output} not written"
-        )
-    from ..io.pairs import write_pairs
-
-    write_pairs(output, pairs, overwrite=args.overwrite, check=False)
-    logger.info("Wrote %d pairs for %d query(s) to %s", len(pairs), len(ret.query_names), output)
+    report = stage.run(
+        conf, args.descriptors, args.output, overwrite=args.overwrite, image_dir=args.images,
+        image_list=args.image_list, extract_conf=preset, weights=args.weights, labels=_LABELS,
+        query_prefix=args.query_prefix, query_list=args.query_list, db_prefix=args.db_prefix,
+        db_list=args.db_list, db_model=args.db_model, db_descriptors=args.db_descriptors,
+    )  # fmt: skip
     if args.visualize is not None:
-        _visualize(args, output, descriptors if descriptors and descriptors.is_file() else None)
-    return 1 if failed else 0
+        _visualize(args, report.output, report.descriptors)
+    return 1 if report.failed else 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

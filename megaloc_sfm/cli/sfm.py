@@ -8,7 +8,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from .common import add_common_args, add_set_arg, run
+from .common import add_common_args, add_set_arg, nonempty, run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,18 +18,49 @@ def build_parser() -> argparse.ArgumentParser:
         "Stages (descriptors, pairs, SIFT, matching, mapping) are skipped when their outputs "
         "exist and their inputs are unchanged.",
     )
-    p.add_argument("--images", type=Path, required=True, help="image folder (searched recursively)")
-    p.add_argument("--outputs", type=Path, required=True, help="output folder")
-    p.add_argument("--config", type=Path, default=None, help="YAML config, e.g. configs/sfm.yaml")
-    p.add_argument("--image-list", type=Path, default=None, help="only these images (one per line)")
+    p.add_argument(
+        "--images",
+        type=nonempty("--images", "a folder", Path),
+        required=True,
+        help="image folder (searched recursively)",
+    )
+    p.add_argument(
+        "--outputs",
+        type=nonempty("--outputs", "a folder", Path),
+        required=True,
+        help="output folder",
+    )
+    p.add_argument(
+        "--config",
+        type=nonempty("--config", "a YAML file or a bundled name, or leave the option out", Path),
+        default=None,
+        help="YAML config: a file, or a bundled name (sfm, sfm_global, sfm_exhaustive, "
+        "sfm_sequential)",
+    )
+    p.add_argument(
+        "--image-list",
+        type=nonempty("--image-list", "a text file of image names, or leave the option out", Path),
+        default=None,
+        help="only these images (one per line)",
+    )
     p.add_argument("--num", type=int, default=None, help="retrieved pairs per image (default 20)")
-    p.add_argument("--retrieval", choices=["megaloc", "exhaustive", "sequential"], default=None)
+    p.add_argument(
+        "--retrieval", choices=["megaloc", "exhaustive", "sequential", "file"], default=None
+    )
+    p.add_argument(
+        "--pairs-file",
+        type=nonempty("--pairs-file", "a pairs file, or leave the option out", Path),
+        default=None,
+        help="match the pairs of this file (megaloc-pairs, hloc or COLMAP: name_a name_b per "
+        "line, names relative to --images) instead of retrieving them; sets --retrieval file",
+    )
     p.add_argument("--max-image-size", type=int, default=None, help="SIFT long side, px")
     p.add_argument(
         "--camera-mode",
         choices=["auto", "single", "per_folder", "per_image"],
         default=None,
-        help="single: one shared camera; per_folder; per_image; auto: shared when same size+EXIF",
+        help="single: one shared camera; per_folder; per_image; auto: pycolmap's default (one "
+        "camera per image, as per_image; use single or per_folder for photos of one camera)",
     )
     p.add_argument("--mapper", choices=["incremental", "global"], default=None)
     p.add_argument("--min-registered", type=int, default=None, help="fail below this many images")
@@ -76,9 +107,9 @@ def user_conf(
     source); then they are combined, so that both may fill the same open slot
     (e.g. pycolmap options under ``matching.verification``).
     """
-    from ..config import deep_update, load_yaml, parse_dotlist
+    from ..config import deep_update, load_config, parse_dotlist
 
-    from_file = load_yaml(config) if config else {}
+    from_file = load_config(config) if config else {}
     from_set = parse_dotlist(list(dotlist))
     schema = _schema(default)
     _check_source(schema, from_file, f"in {config}")
@@ -126,6 +157,9 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "retrieval": args.retrieval,
         "min_registered": args.min_registered,
     }
+    if args.pairs_file is not None:
+        flags["pairs_file"] = str(args.pairs_file.absolute())
+        flags["retrieval"] = flags["retrieval"] or "file"
     for key, value in flags.items():
         if value is not None:
             conf[key] = value

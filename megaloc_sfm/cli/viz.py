@@ -7,11 +7,18 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..errors import UserError
-from .common import add_common_args, run
+from .common import add_common_args, nonempty, run
 
 
 class VizError(UserError, ValueError):
     """Inputs of megaloc-viz that do not fit together."""
+
+
+MAX_TILE_HEIGHT = 2000  # px: a row of 1 + k tiles this tall is already ~100 MB of RGB
+
+
+def _path(option: str, what: str):
+    return nonempty(option, what, Path)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,22 +30,27 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="what", required=True, metavar="WHAT", help="what to draw")
 
     rows = sub.add_parser("rows", help="query + top-k retrieved images, one PNG per query")
-    rows.add_argument("--images", required=True, type=Path, help="image folder")
+    rows.add_argument(
+        "--images", required=True, type=_path("--images", "a folder"), help="image folder"
+    )
     rows.add_argument(
         "--descriptors",
-        type=Path,
+        type=_path("--descriptors", "descriptor files (.h5)"),
         nargs="+",
         default=None,
         help="descriptor h5 file(s): retrieve among them and print scores",
     )
     rows.add_argument(
         "--pairs",
-        type=Path,
+        type=_path("--pairs", "a pairs file"),
         default=None,
         help="pairs file: show each query's partners (ranked by --descriptors when given)",
     )
     rows.add_argument(
-        "--output", required=True, type=Path, help="output folder (one PNG per query)"
+        "--output",
+        required=True,
+        type=_path("--output", "a folder"),
+        help="output folder (one PNG per query)",
     )
     rows.add_argument(
         "--num-queries", type=int, default=8, help="queries drawn, evenly sampled (default 8)"
@@ -47,18 +59,30 @@ def build_parser() -> argparse.ArgumentParser:
         "--k", type=int, default=5, help="retrieved images (or partners) per row, >= 1 (default 5)"
     )
     rows.add_argument(
-        "--tile-height", type=int, default=200, help="image height in pixels (default 200)"
+        "--tile-height",
+        type=int,
+        default=200,
+        help=f"image height in pixels, 16 to {MAX_TILE_HEIGHT} (default 200)",
     )
 
     mat = sub.add_parser("matrix", help="adjacency matrix of a pairs file, sorted by name")
     mat.add_argument(
-        "--pairs", required=True, type=Path, help="pairs file, one 'name_a name_b' per line"
+        "--pairs",
+        required=True,
+        type=_path("--pairs", "a pairs file"),
+        help="pairs file, one 'name_a name_b' per line",
     )
-    mat.add_argument("--output", required=True, type=Path, help="PNG file to write")
+    mat.add_argument(
+        "--output", required=True, type=_path("--output", "a PNG file"), help="PNG file to write"
+    )
 
     rec = sub.add_parser("reconstruction", help="top-down plot of a COLMAP model")
-    rec.add_argument("--model", required=True, type=Path, help="COLMAP model folder")
-    rec.add_argument("--output", required=True, type=Path, help="PNG file to write")
+    rec.add_argument(
+        "--model", required=True, type=_path("--model", "a folder"), help="COLMAP model folder"
+    )
+    rec.add_argument(
+        "--output", required=True, type=_path("--output", "a PNG file"), help="PNG file to write"
+    )
 
     for s in (rows, mat, rec):
         s.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -102,6 +126,13 @@ def _rows_from_descriptors(args: argparse.Namespace) -> list[Path]:
     full_idx = np.full((n, idx.shape[1]), -1, np.int64)
     full_sc = np.zeros((n, idx.shape[1]), np.float32)
     full_idx[pick], full_sc[pick] = idx.numpy(), scores.numpy()
+    drawn = {names[i] for i in [*pick, *idx.flatten().tolist()] if i >= 0}
+    missing = sorted(n for n in drawn if not (args.images / n).is_file())
+    if missing:  # before the output folder is made
+        raise VizError(
+            f"{len(missing)} image(s) of the descriptors are not in --images {args.images}, e.g. "
+            f"{missing[0]}; give the folder that the descriptors were extracted from"
+        )
     return save_retrieval_rows(
         args.images,
         names,
@@ -127,8 +158,15 @@ def _body(args: argparse.Namespace) -> int:
         ):
             if value < low:
                 raise VizError(f"{option} must be at least {low}, got {value}")
+        if args.tile_height > MAX_TILE_HEIGHT:
+            raise VizError(
+                f"--tile-height must be at most {MAX_TILE_HEIGHT} pixels, got {args.tile_height}"
+            )
     if args.what == "rows" and args.pairs is None and args.descriptors is None:
         raise VizError("megaloc-viz rows needs --descriptors and/or --pairs")
+    if args.what == "rows" and not args.images.is_dir():  # before the output folder is made
+        what = "is not a folder" if args.images.exists() else "not found"
+        raise VizError(f"--images {args.images}: {what}; give the folder of the images")
     _free(args)
     if args.what == "rows":
         from ..io.pictures import clear_pictures, record_pictures

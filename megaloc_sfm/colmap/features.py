@@ -23,7 +23,8 @@ logger = logging.getLogger(__name__)
 
 default_conf: dict[str, Any] = {
     "max_image_size": 1600,  # long side SIFT sees, px (-1: full size)
-    "camera_mode": "auto",  # single | per_folder | per_image | auto (same size + EXIF = shared)
+    # single | per_folder | per_image | auto (pycolmap's default: one camera per image)
+    "camera_mode": "auto",
     "camera_model": "SIMPLE_RADIAL",
     "device": "auto",  # auto | cpu | cuda
     "num_threads": -1,

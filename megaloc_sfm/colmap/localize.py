@@ -7,7 +7,6 @@ reference tracks, then pycolmap's LO-RANSAC absolute pose and its refinement.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -18,12 +17,21 @@ import pycolmap
 import torch
 from tqdm import tqdm
 
-from ..config import merge_conf
+from ..config import ConfigError, merge_conf
 from ..errors import UserError
 from . import features
 from .checks import boolean, groups, integer, number, writable_file
 from .folder_lock import reading_outputs
 from .localize_descriptors import REF_DESCRIPTORS, describe_both
+from .localize_outputs import (
+    LocalizationError,
+    OutputExistsError,
+    check_free,
+    check_outputs_free,
+    eval_path,
+    log_path,
+    write_outputs,
+)
 from .matching import match_sift
 from .queries import QueryCamera, camera_for_query, find_queries
 from .reconstruction import read_model, registered_names
@@ -31,13 +39,32 @@ from .retrieval_stages import check_retrieval_conf
 from .sfm_conf import check_features
 from .state import fingerprint
 
+__all__ = [
+    "LocalizationError",
+    "OutputExistsError",
+    "check_conf",
+    "check_free",
+    "check_outputs_free",
+    "eval_path",
+    "log_path",
+    "main",
+    "refuse_sfm_only",
+    "write_outputs",
+]
+
 logger = logging.getLogger(__name__)
+
+# megaloc-sfm's database-camera settings: no query camera comes from them (see refuse_sfm_only)
+SFM_ONLY_FEATURES = ("camera_model", "camera_mode", "reader")
 
 default_conf: dict[str, Any] = {
     "num": 10,  # retrieved reference images per query
     "descriptors": {"preset": "megaloc", "conf": {}},
     # SIFT; max_image_size None: the reference megaloc-sfm run's setting (its config.yaml)
-    "features": {**features.default_conf, "max_image_size": None},
+    "features": {
+        **{k: v for k, v in features.default_conf.items() if k not in SFM_ONLY_FEATURES},
+        "max_image_size": None,
+    },
     "max_ratio": 0.8,
     "max_distance": 0.7,
     "ransac_threshold": 12.0,  # px, LO-RANSAC inlier threshold
@@ -51,11 +78,28 @@ default_conf: dict[str, Any] = {
 }
 
 
+def refuse_sfm_only(conf: Mapping[str, Any] | None, source: str = "") -> None:
+    """Refuse megaloc-sfm's camera settings (``features.camera_model``, ``camera_mode``,
+    ``reader``) in a user's ``conf`` in one line, ``source`` (`` in FILE``) naming where."""
+    feats = (conf or {}).get("features")
+    if not isinstance(feats, Mapping):
+        return
+    for key in SFM_ONLY_FEATURES:
+        if key in feats:
+            raise ConfigError(
+                f"option 'features.{key}'{source} is megaloc-sfm's and megaloc-localize does "
+                "not take it: query intrinsics come from an hloc query list with intrinsics "
+                "(--queries 'name MODEL W H params...'), else from EXIF (SIMPLE_RADIAL), a "
+                "reference camera of the same size or 1.2 x the long side; remove it"
+            )
+
+
 def check_conf(conf: Mapping[str, Any], devices: bool = True) -> None:
     """Every value checked before any work (ConfigError naming the option).
 
     ``devices``: also refuse a descriptor device this machine lacks (no model given).
     """
+    refuse_sfm_only(conf)
     groups(default_conf, conf)
     if conf["fallback"] not in ("none", "top1"):
         raise UserError(f"--fallback must be none or top1; got {conf['fallback']!r}")
@@ -71,73 +115,6 @@ def check_conf(conf: Mapping[str, Any], devices: bool = True) -> None:
     check_retrieval_conf(conf["descriptors"], devices=devices)
 
 
-class LocalizationError(UserError):
-    """Missing reference data, or a reference model that does not match its database."""
-
-
-class OutputExistsError(LocalizationError):
-    """An output file exists and ``overwrite`` was not asked for."""
-
-
-def check_free(paths: Sequence[Path]) -> None:
-    """Refuse when any of ``paths`` exists (the caller did not ask to overwrite)."""
-    for path in paths:
-        if Path(path).exists():
-            raise OutputExistsError(
-                f"{path} exists; pass --overwrite to replace it or choose another --output"
-            )
-
-
-def check_outputs_free(output: Path) -> None:
-    """Refuse the poses file and its log when either exists, but for a log of this command
-    without its poses: what a run cut short leaves (see :func:`write_outputs`), replaced."""
-    log = log_path(output)
-    check_free([output])
-    if log.exists() and not _own_log(log):
-        check_free([log])
-    if log.exists():
-        logger.info("%s is the log of a run cut short (no %s): it is replaced", log, output.name)
-
-
-def _own_log(path: Path) -> bool:
-    """Whether ``path`` is a log that megaloc-localize wrote (its summary and queries)."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, ValueError):
-        return False
-    summary = data.get("summary") if isinstance(data, dict) else None
-    return (
-        isinstance(summary, dict)
-        and "conf_key" in summary
-        and isinstance(data.get("queries"), dict)
-    )
-
-
-def write_outputs(output: Path, poses: Mapping[str, Any], log: Mapping[str, Any]) -> None:
-    """Write the log, then the poses, so that poses never stand beside another run's log.
-
-    Both go to temporary files first (``NAME.tmp``, which a killed run's rerun
-    writes over); then an earlier run's poses are removed, the log is renamed
-    into place, and the poses last. A kill at any step leaves the earlier pair,
-    the new pair, or a log without poses, which a rerun replaces without
-    ``--overwrite`` (:func:`check_outputs_free`).
-    """
-    from .pose_eval import write_poses
-
-    log_file = log_path(output)
-    tmp_log = log_file.with_name(log_file.name + ".tmp")
-    tmp_poses = output.with_name(output.name + ".tmp")
-    try:
-        tmp_log.write_text(json.dumps(log, indent=2))
-        write_poses(tmp_poses, poses)
-        output.unlink(missing_ok=True)
-        tmp_log.replace(log_file)
-        tmp_poses.replace(output)
-    finally:
-        tmp_log.unlink(missing_ok=True)
-        tmp_poses.unlink(missing_ok=True)
-
-
 def find_reference_database(reference: Path, database: Path | None = None) -> Path:
     """``database`` or ``database.db`` in the model folder or its parent (megaloc-sfm layout)."""
     if database is not None:
@@ -151,6 +128,37 @@ def find_reference_database(reference: Path, database: Path | None = None) -> Pa
         f"no COLMAP database.db in {reference} or {reference.parent}: the reference SIFT "
         "keypoints are needed; pass --reference-db (megaloc-sfm writes it beside sfm/)"
     )
+
+
+def check_reference_database(path: Path, names: Sequence[str]) -> None:
+    """Refuse a ``path`` that is not a COLMAP database holding every image of ``names``
+    (read-only: pycolmap would write its schema into any file it is given)."""
+    import sqlite3
+
+    advice = "give the database.db the model was built from (--reference-db)"
+    try:
+        with Path(path).open("rb") as fd:
+            head = fd.read(16)
+    except OSError as err:
+        raise LocalizationError(f"cannot read the reference database {path}: {err}") from None
+    if head != b"SQLite format 3\x00":
+        raise LocalizationError(f"{path} is not a COLMAP database (not an SQLite file); {advice}")
+    try:
+        con = sqlite3.connect(Path(path).absolute().as_uri() + "?mode=ro", uri=True)
+        try:
+            stored = {row[0] for row in con.execute("SELECT name FROM images")}
+            con.execute("SELECT image_id FROM keypoints LIMIT 1").fetchall()
+        finally:
+            con.close()
+    except sqlite3.Error as err:
+        raise LocalizationError(f"{path} is not a COLMAP database ({err}); {advice}") from None
+    missing = sorted(set(names) - stored)
+    if missing:
+        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        raise LocalizationError(
+            f"{len(missing)} registered image(s) of the reference model are not in the database "
+            f"{path}: {', '.join(missing[:5])}{more}; {advice}"
+        )
 
 
 def retrieve(q: np.ndarray, db: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -258,12 +266,15 @@ def main(
 
     Writes ``output`` (``name qw qx qy qz tx ty tz``, world to camera, localized
     queries only) and ``<output stem>_log.json`` (every query: retrieved names,
-    inliers, success, intrinsics source). Either existing is refused (before
-    any work) unless ``overwrite``, but for the log that a run cut short left
-    without its poses (see :func:`write_outputs`). While it reads a megaloc-sfm
+    inliers, success, intrinsics source), and removes the ``<output
+    stem>_eval.json`` of the poses it replaces. Either existing is refused
+    (before any work) unless ``overwrite``, but for the log or evaluation of
+    this command that a run cut short left without its poses (see
+    :func:`write_outputs`). While it reads a megaloc-sfm
     outputs folder (the model's, or the database's), that folder's lock is held
     shared: a megaloc-sfm rebuilding it refuses this run, and is refused by it.
     """
+    refuse_sfm_only(conf)  # before the merge: a clearer line than "unknown option"
     conf = merge_conf(default_conf, conf)
     check_conf(conf, devices=model is None)
     reference, output = Path(reference), Path(output)
@@ -300,6 +311,7 @@ def _localize(
     db_names = registered_names(rec)
     if not db_names:
         raise LocalizationError(f"the reference model {reference} has no registered image")
+    check_reference_database(db_path, db_names)  # before any work: a wrong file stays as it is
     qdir, qnames, qlist = find_queries(Path(queries), query_images)
 
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -360,18 +372,18 @@ def _localize(
         "localized": len(qnames) - len(failed),
         "failed": failed,
         "fallback": conf["fallback"],
+        "fallback_poses": sorted(n for n, e in log.items() if e["fallback"]),  # failed, posed
         "reference": str(reference),
         "conf_key": fingerprint(conf),
         "poses": output.name,
     }
     write_outputs(output, poses, {"summary": summary, "queries": log})
     logger.info(
-        "localized %d of %d queries; poses in %s", summary["localized"], len(qnames), output
+        "localized %d of %d queries (%d fallback poses); poses in %s",
+        summary["localized"],
+        len(qnames),
+        len(summary["fallback_poses"]),
+        output,
     )
     if failed:
         logger.warning("not localized: %s", ", ".join(failed[:10]))
-
-
-def log_path(output: Path) -> Path:
-    """``poses.txt`` -> ``poses_log.json``."""
-    return output.with_name(output.stem + "_log.json")

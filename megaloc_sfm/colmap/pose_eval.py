@@ -127,6 +127,7 @@ def evaluate_poses(
     ground_truth: Mapping[str, Pose],
     thresholds: Sequence[tuple[float, float]] = THRESHOLDS,
     queries: Iterable[str] | None = None,
+    localized: Iterable[str] | None = None,
 ) -> dict[str, Any]:
     """Share of the queries with a ground-truth pose that lie within each ``(metres, degrees)``.
 
@@ -136,6 +137,11 @@ def evaluate_poses(
     them). An evaluated query without an estimate counts as a failure (infinite
     error); the medians are over the evaluated queries (infinite when half or
     more failed). ``evaluated`` in the result says how many counted.
+
+    ``localized``: the queries the run localized (its log's successes; None:
+    every estimate). An estimate of another query is a fallback pose (``--fallback
+    top1``): counted under ``fallback``, not ``localized``. ``recall`` takes it
+    as an estimate; ``recall_localized`` counts it as a failure.
     """
     if not ground_truth:
         raise PoseFileError("the ground-truth pose file holds no pose")
@@ -160,27 +166,45 @@ def evaluate_poses(
     for i, n in enumerate(names):
         if n in estimates:
             dt[i], dr[i] = pose_error(estimates[n], ground_truth[n])
-    recall = {f"{m:g}m_{d:g}deg": float(np.mean((dt <= m) & (dr <= d))) for m, d in thresholds}
+    ok = set(estimates if localized is None else localized) & set(estimates)
+    fallback = [n for n in names if n in estimates and n not in ok]
+    own = np.array([n in ok for n in names], bool)
     return {
         "evaluated": len(names),
         "queries": len(names) + len(no_gt),
-        "localized": int(sum(n in estimates for n in names)),
+        "localized": int(own.sum()),
+        "fallback": len(fallback),
+        "failed": int(sum(n not in estimates for n in names)),
+        "fallback_queries": fallback,
         "not_queried": len(not_queried),
         "without_ground_truth": no_gt,
-        "recall": recall,
+        "recall_note": "recall: share of the evaluated queries within each threshold, fallback "
+        "poses counted as estimates; recall_localized: fallback poses counted as failures",
+        "recall": _recall(dt, dr, thresholds),
+        "recall_localized": _recall(np.where(own, dt, np.inf), dr, thresholds),
         "median_translation_error": float(np.median(dt)),
         "median_rotation_error_deg": float(np.median(dr)),
         "errors": {n: [float(dt[i]), float(dr[i])] for i, n in enumerate(names)},
     }
 
 
+def _recall(
+    dt: np.ndarray, dr: np.ndarray, thresholds: Sequence[tuple[float, float]]
+) -> dict[str, float]:
+    """Share of the errors ``(dt, dr)`` within each ``(metres, degrees)``, keyed ``0.25m_2deg``."""
+    return {f"{m:g}m_{d:g}deg": float(np.mean((dt <= m) & (dr <= d))) for m, d in thresholds}
+
+
 def format_recall(result: Mapping[str, Any]) -> str:
-    """One line: ``(0.25m, 2deg): 50.0% ...  median 0.12 m, 0.8 deg``."""
+    """One line: ``(0.25m, 2deg): 50.0% ...  median 0.12 m, 0.8 deg`` (and, with fallback
+    poses, that they count as estimates there)."""
     parts = [f"{k.replace('_', ', ')}: {100 * v:.1f}%" for k, v in result["recall"].items()]
+    note = "  (fallback poses counted as estimates)" if result.get("fallback") else ""
     return (
         "  ".join(parts)
         + f"  median {result['median_translation_error']:.3g} m, "
         + f"{result['median_rotation_error_deg']:.3g} deg"
+        + note
     )
 
 
@@ -189,8 +213,15 @@ def read_poses(path: str | Path) -> dict[str, Pose]:
     path = Path(path)
     if not path.is_file():
         raise PoseFileError(f"pose file not found: {path}")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise PoseFileError(
+            f"cannot read the pose file {path} ({err}); it must be UTF-8 text with "
+            "'name qw qx qy qz tx ty tz' lines"
+        ) from None
     out: dict[str, Pose] = {}
-    for i, line in enumerate(path.read_text().splitlines(), 1):
+    for i, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue

@@ -153,3 +153,32 @@ def megaloc_pairs(
     return pairs.main(
         conf, descriptors, output, overwrite=True, query_list=list(names), db_list=list(names)
     )
+
+
+def file_pairs(path: Path, names: Sequence[str]) -> list[tuple[str, str]]:
+    """The pairs of a user's pairs file among ``names``, self pairs and repeats dropped.
+
+    Raises:
+        UserError: the file cannot be read, names an image not among ``names``, or holds no
+            pair of two images.
+    """
+    from ..io.pairs import PairsFileError, read_pairs
+    from .matching import unique_pairs
+
+    try:
+        pairs = [(str(a), str(b)) for a, b in read_pairs(Path(path))]
+    except (OSError, UnicodeDecodeError, PairsFileError) as err:
+        raise UserError(f"cannot read the pairs file {path} (pairs_file): {err}") from None
+    known = set(names)
+    unknown = sorted({n for pair in pairs for n in pair if n not in known})
+    if unknown:
+        more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+        raise UserError(
+            f"the pairs file {path} names {len(unknown)} image(s) not among the images "
+            f"(--images / --image-list): {', '.join(unknown[:5])}{more}; its names must be "
+            "paths relative to the image folder, as megaloc-pairs and hloc write them"
+        )
+    kept = unique_pairs(pairs)
+    if not kept:
+        raise UserError(f"the pairs file {path} holds no pair of two different images")
+    return kept

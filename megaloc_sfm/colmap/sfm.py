@@ -12,7 +12,6 @@ folder's lock (:mod:`.folder_lock`): one run per outputs folder.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
@@ -28,9 +27,10 @@ from . import features, matching, reconstruction
 from .checks import writable_folder
 from .descriptors_stage import descriptors_stage, needs_model
 from .folder_lock import LOCK_NAME, hold_outputs
-from .retrieval_stages import megaloc_pairs
-from .runner import RUN_RECORD, ColmapLog, OutputExistsError, Runner, logs_built_with
+from .retrieval_stages import file_pairs, megaloc_pairs
+from .runner import RUN_RECORD, ColmapLog, OutputExistsError, Runner
 from .sfm_conf import RETRIEVALS, check_conf, default_conf, mapping_settings, pairs_name
+from .sfm_summary import PLOT_NAME, SFM_NAME, SUMMARY_NAME, finish
 from .state import STATE_NAME, file_signature, fingerprint
 from .weights_id import weights_identity
 
@@ -48,12 +48,18 @@ logger = logging.getLogger(__name__)
 
 DESCRIPTORS_NAME = "global-feats-megaloc.h5"
 DATABASE_NAME = "database.db"
-SFM_NAME = "sfm"
-SUMMARY_NAME = "summary.json"
 CONFIG_NAME = "config.yaml"
-PLOT_NAME = "sfm-topdown.png"
 WORK_NAME = "mapper-work"
 RUN_FILES = (CONFIG_NAME, SUMMARY_NAME, PLOT_NAME)  # the files of the run as a whole
+
+# the settings each retrieval reads (a change of another leaves its pairs as they are); a file
+# is keyed on its signature, like the descriptors
+PAIR_KEYS = {
+    "megaloc": ("num_pairs", "pairs"),
+    "sequential": ("sequential_overlap",),
+    "exhaustive": (),
+    "file": (),
+}
 
 # settings that change how fast a stage runs, not what it writes: no rerun when they change
 _SPEED_ONLY = ("num_threads", "device")
@@ -172,7 +178,8 @@ def main(
         if checked.run.state.changed():  # a run that just ended wrote the folder: check again
             logger.info("%s changed while this run checked it: checking again", outputs)
             checked = _check(conf, images, outputs, names, weights, model, overwrite)
-        return _stages(conf, images, outputs, names, checked, weights, model)
+        with ColmapLog(outputs) as log:  # started by the first pycolmap stage that runs, if any
+            return _stages(conf, images, outputs, names, checked, weights, model, log)
 
 
 @dataclass
@@ -208,6 +215,8 @@ def _check(
     replaced = run.check_foreign(plan)
     img_key = _images_key(images, names)
     ident, known = (None, None)
+    if conf["retrieval"] == "file":  # its names, before anything is written
+        file_pairs(Path(conf["pairs_file"]), names)
     if conf["retrieval"] == "megaloc":  # missing weights: exit status 2 before anything is written
         ident, known = weights_identity(weights, model, run.state.note("weights"))
         stale, desc = desc_path in replaced, conf["descriptors"]
@@ -231,6 +240,7 @@ def _stages(
     checked: _Checked,
     weights: str | Path | None,
     model: Any | None,
+    log: ColmapLog,
 ) -> Path:
     """Run (or skip) every stage, the folder locked and checked."""
     run, retrieval = checked.run, conf["retrieval"]
@@ -244,7 +254,6 @@ def _stages(
     if checked.known:
         run.state.set_note("weights", checked.known)
     save_yaml(conf, outputs / CONFIG_NAME)
-    log = ColmapLog(outputs)  # started by the first pycolmap stage that runs, if any
 
     # 1. global descriptors (megaloc retrieval only), keyed on the weights' SHA-256
     if retrieval == "megaloc":
@@ -253,15 +262,18 @@ def _stages(
                           model=model)  # fmt: skip
 
     # 2. pairs
-    pair_conf = {k: conf[k] for k in ("retrieval", "num_pairs", "sequential_overlap", "pairs")}
-    pair_inputs = [desc_path] if retrieval == "megaloc" else []
+    pair_conf = {k: conf[k] for k in ("retrieval", *PAIR_KEYS[retrieval])}  # what it reads
+    pair_inputs = {"megaloc": [desc_path], "file": [Path(str(conf["pairs_file"]))]}
+    pair_inputs = pair_inputs.get(retrieval, [])
     pairs_key = fingerprint({"p": pair_conf, "names": names}, pair_inputs)
 
     def make_pairs() -> dict[str, Any]:
         if retrieval == "megaloc":
             megaloc_pairs(conf["pairs"], desc_path, names, int(conf["num_pairs"]), pairs_path)
             return {"pairs": len(matching.unique_pairs(matching.read_pairs(pairs_path)))}
-        if retrieval == "exhaustive":
+        if retrieval == "file":
+            pairs = file_pairs(Path(conf["pairs_file"]), names)
+        elif retrieval == "exhaustive":
             pairs = matching.exhaustive_pairs(names)
         else:
             pairs = matching.sequential_pairs(names, int(conf["sequential_overlap"]))
@@ -307,84 +319,4 @@ def _stages(
         return {"models": counts}
 
     map_info = run.stage("mapping", map_key, [sfm_dir], log.wrap(make_models), owns=[sfm_dir, work])
-    return _finish(conf, run, names, outputs, pair_info, match_info, map_info)
-
-
-def _finish(
-    conf: Mapping[str, Any],
-    run: Runner,
-    names: Sequence[str],
-    outputs: Path,
-    pair_info: Mapping[str, Any],
-    match_info: Mapping[str, Any],
-    map_info: Mapping[str, Any],
-) -> Path:
-    """Write ``summary.json`` (and the top-down plot); MappingError when the model falls short."""
-    sfm_dir = outputs / SFM_NAME
-    summary: dict[str, Any] = {
-        "images": len(names),
-        "retrieval": conf["retrieval"],
-        "mapper": conf["mapping"]["mapper"],
-        "models": map_info.get("models", []),
-        "pairs": {
-            "listed": pair_info.get("pairs"),
-            "matched": match_info.get("matched"),
-            "verified": match_info.get("verified"),
-            "exhaustive": matching.num_exhaustive(len(names)),
-        },
-        "seconds": run.seconds,
-        "seconds_when_built": run.built,
-        "skipped": run.skipped,
-        **logs_built_with(run),
-    }
-    n_ex = summary["pairs"]["exhaustive"]
-    summary["pairs"]["fraction_of_exhaustive"] = (
-        round(summary["pairs"]["listed"] / n_ex, 4) if n_ex else None
-    )
-    rec = None
-    if summary["models"]:
-        rec = pycolmap.Reconstruction(str(sfm_dir))
-        summary.update(reconstruction.model_stats(rec, len(names)))
-        summary["registered_of_total"] = f"{summary['registered']}/{len(names)}"
-        summary["unregistered"] = sorted(set(names) - set(reconstruction.registered_names(rec)))
-        summary["plot"] = _plot(rec, outputs / PLOT_NAME)
-    else:
-        summary.update({"registered": 0, "total": len(names)})
-    _write_json(summary, outputs / SUMMARY_NAME)
-    if rec is None:
-        hint = (
-            "a larger --max-image-size or photos that overlap more"
-            if conf["retrieval"] == "exhaustive"
-            else "--retrieval exhaustive, a larger --num or a larger --max-image-size"
-        )
-        raise reconstruction.MappingError(
-            f"no model could be built from {len(names)} images ({match_info.get('verified')} "
-            f"verified pairs of {pair_info.get('pairs')} listed); outputs kept in {outputs}. "
-            f"Try {hint}"
-        )
-    need = int(conf["min_registered"])
-    if summary["registered"] < need:
-        raise reconstruction.MappingError(
-            f"only {summary['registered']} of {len(names)} images registered, fewer than "
-            f"--min-registered {need}; the model and summary are kept in {outputs}"
-        )
-    return sfm_dir
-
-
-def _plot(rec: pycolmap.Reconstruction, path: Path) -> str | None:
-    try:
-        from ..viz import plot_reconstruction_topdown
-    except ImportError:
-        from .plot import plot_reconstruction_topdown
-    try:
-        plot_reconstruction_topdown(rec, path)
-    except Exception as err:  # a plot must never lose a finished model
-        logger.warning("could not draw %s: %s", path, err)
-        return None
-    return path.name
-
-
-def _write_json(data: Mapping[str, Any], path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    tmp.replace(path)
+    return finish(conf, run, names, outputs, pair_info, match_info, map_info)

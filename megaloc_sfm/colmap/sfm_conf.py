@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import pycolmap
@@ -20,11 +21,13 @@ from .options import (
 )
 from .retrieval_stages import check_retrieval_conf
 
-RETRIEVALS = ("megaloc", "exhaustive", "sequential")
+RETRIEVALS = ("megaloc", "exhaustive", "sequential", "file")
 MAPPERS = ("incremental", "global")
 
 default_conf: dict[str, Any] = {
-    "retrieval": "megaloc",  # megaloc | exhaustive | sequential (baselines without retrieval)
+    # megaloc | exhaustive | sequential (baselines without retrieval) | file (pairs_file)
+    "retrieval": "megaloc",
+    "pairs_file": None,  # retrieval file: a pairs file (megaloc-pairs, hloc, COLMAP) to match
     "num_pairs": 20,  # retrieved pairs per image (megaloc)
     "sequential_overlap": 10,  # neighbours in name order (sequential)
     "descriptors": {"preset": "megaloc", "conf": {}},  # megaloc_sfm.extract preset + overrides
@@ -97,6 +100,14 @@ def check_conf(conf: Mapping[str, Any]) -> None:
         raise ConfigError(
             f"option 'retrieval' must be one of {', '.join(RETRIEVALS)}; got {conf['retrieval']!r}"
         )
+    _check_pairs_file(conf)
+    owned = {
+        "num": "set num_pairs (--num) instead",
+        "unique": "its pairs are always unique (COLMAP matches a pair once)",
+    }
+    for key, why in owned.items():
+        if isinstance(conf["pairs"], Mapping) and key in conf["pairs"]:
+            raise ConfigError(f"option 'pairs.{key}' is megaloc-sfm's own: {why}")
     integer(conf["num_pairs"], "num_pairs", 1)
     integer(conf["sequential_overlap"], "sequential_overlap", 1)
     integer(conf["min_registered"], "min_registered", 0)
@@ -126,3 +137,22 @@ def mapping_settings(mapping: Mapping[str, Any]) -> dict[str, Any]:
     """What the mapping stage's result depends on: the mapper in use and its options only."""
     name = mapping["mapper"]
     return {"mapper": name, "seed": mapping["seed"], name: mapping.get(name) or {}}
+
+
+def _check_pairs_file(conf: Mapping[str, Any]) -> None:
+    """``pairs_file`` goes with ``retrieval: file``, and names a file."""
+    path = conf["pairs_file"]
+    if conf["retrieval"] != "file":
+        if path is not None:
+            raise ConfigError(
+                "option 'pairs_file' is read by retrieval file only (--pairs-file sets both); "
+                f"retrieval is {conf['retrieval']!r}"
+            )
+        return
+    if not isinstance(path, str) or not path.strip():
+        raise ConfigError(
+            "retrieval file needs option 'pairs_file': a pairs file of megaloc-pairs, hloc or "
+            "COLMAP (name_a name_b per line); give it with --pairs-file PATH"
+        )
+    if not Path(path).is_file():
+        raise ConfigError(f"option 'pairs_file': file not found: {path}")

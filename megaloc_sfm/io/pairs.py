@@ -68,13 +68,24 @@ def write_pairs(
     return path
 
 
+def read_text(path: Path, what: str, layout: str) -> str:
+    """The text of ``path``; PairsFileError naming ``what`` and the file when it is not UTF-8."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise PairsFileError(
+            f"{what} {path} is not a UTF-8 text file; give a text file with {layout}"
+        ) from None
+
+
 def read_pairs(path: str | Path) -> list[tuple[str, str]]:
     """The pairs of a file (blank and ``#`` lines ignored); PairsFileError on bad lines."""
     path = Path(path)
     if not path.is_file():
         raise PairsFileError(f"pairs file not found: {path}")
+    text = read_text(path, "pairs file", "one 'name_a name_b' per line")
     pairs = []
-    for no, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+    for no, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -111,7 +122,7 @@ def read_image_list(path: str | Path) -> list[str]:
     for f in list_files(path):
         if not f.is_file():
             raise PairsFileError(f"image list not found: {f}")
-        for line in f.read_text(encoding="utf-8").splitlines():
+        for line in read_text(f, "image list", "one image name per line").splitlines():
             line = line.strip()
             if line and not line.startswith("#"):
                 names.setdefault(line.split()[0], None)
