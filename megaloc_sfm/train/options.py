@@ -221,7 +221,7 @@ def check_conf(conf: dict[str, Any]) -> None:
 
 
 def _magnitude(value: float) -> bool:
-    return 0 < value < 30  # kornia's RandAugment range
+    return 0 < value < 30  # strictly inside RandAugment's 31 bins (0 to 30)
 
 
 def check_groups(default: dict[str, Any], conf: dict[str, Any], where: str = "") -> None:
