@@ -55,7 +55,7 @@ step tests 210 "$RES/tests.log" python3 -m pytest -q -rP -p no:cacheprovider \
 step retrieval_scale 150 "$RES/bench.log" python3 benchmarks/retrieval_scale.py --device "$DEV" \
   --sizes $SIZES --repeat 1 --direct-max-gb 12 --json "$RES/retrieval_scale.json"
 # shellcheck disable=SC2086
-step model_speed 75 "$RES/bench.log" python3 benchmarks/model_speed.py --device "$DEV" \
+step model_speed 100 "$RES/bench.log" python3 benchmarks/model_speed.py --device "$DEV" \
   --precisions $PREC --batch-sizes $BATCH --iters 5 --json "$RES/model_speed.json"
 # shellcheck disable=SC2086
 step train_memory 90 "$RES/bench.log" python3 benchmarks/train_memory.py $TRAIN \
