@@ -233,7 +233,9 @@ def run(
     selection, overrides = _split_kwargs(kwargs)
     if overrides:
         conf = get_conf({**conf, **overrides})
-    given = [] if descriptors is None else paths_of(descriptors)
+    # as given: a trailing "/" (a folder to create) must reach resolve_descriptors
+    one = isinstance(descriptors, str | Path)
+    given = [] if descriptors is None else [descriptors] if one else list(descriptors)
     if image_dir is None and not given:
         raise PairsError(
             f"give {lab['image_dir']} (extracts what is missing) or {lab['descriptors']}"

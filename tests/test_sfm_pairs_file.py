@@ -65,3 +65,22 @@ def test_bad_pairs_files_are_refused_before_any_work(
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1, err
     assert not out.exists()
+
+
+def test_pairs_file_is_saved_absolute_and_never_the_runs_own_copy(
+    small_images: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    """A relative pairs_file (config or --set) is recorded absolute, so the saved config.yaml
+    reruns from any folder; the pipeline's own pairs-file.txt is not an input (it would
+    rerun three stages on every run)."""
+    import yaml
+
+    monkeypatch.chdir(tmp_path)
+    Path("pf.txt").write_text("\n".join(" ".join(p) for p in combinations(SMALL_SFM_NAMES, 2)))
+    out = tmp_path / "out"
+    assert _run(small_images, out, "--retrieval", "file", "--set", "pairs_file=pf.txt") == 0
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["pairs_file"] == str(tmp_path / "pf.txt")
+    own = ("--retrieval", "file", "--pairs-file", str(out / "pairs-file.txt"))
+    assert _run(small_images, out, *own) == 1
+    assert "the copy this pipeline writes" in capsys.readouterr().err

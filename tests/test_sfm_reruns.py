@@ -204,3 +204,19 @@ def test_a_rerun_without_a_model_leaves_no_plot_of_the_old_one(
     assert "no model could be built" in capsys.readouterr().err
     assert _summary(out)["models"] == [] and "plot" not in _summary(out)
     assert not (out / "sfm-topdown.png").exists()
+
+
+def test_a_folder_keyed_the_old_way_reruns_nothing(
+    small_images: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Folders made when the pairs stage was keyed on every pairs setting (whatever the
+    retrieval read) keep their record: the unchanged rerun matches nothing again."""
+    from megaloc_sfm.colmap import sfm
+
+    out = tmp_path / "out"
+    every = ("num_pairs", "sequential_overlap", "pairs")
+    with monkeypatch.context() as m:  # the earlier key
+        m.setattr(sfm, "PAIR_KEYS", dict.fromkeys(sfm.PAIR_KEYS, every))
+        assert _run(small_images, out) == 0
+    assert _run(small_images, out) == 0
+    assert _summary(out)["skipped"] == ALL_STAGES

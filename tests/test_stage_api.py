@@ -87,6 +87,22 @@ def test_pairs_main_takes_an_image_folder(tmp_path, data_dir):
         stage.main({"num": 2}, tmp_path / "f.h5", tmp_path / "p.txt", image_list=names)
 
 
+def test_a_descriptor_folder_yet_to_be_made_with_images(tmp_path, data_dir, fill_rule_weights):
+    """``--descriptors d2/`` (a folder that does not exist yet, named so by its slash) holds
+    the preset's file, as the README says, also when the stage creates it."""
+    from megaloc_sfm.cli.pairs import main
+
+    images = tmp_path / "images"
+    images.mkdir()
+    for p in sorted((data_dir / "sacre_coeur").glob("*.jpg"))[:3]:
+        shutil.copy(p, images / p.name)
+    argv = ["--images", str(images), "--num", "2", "--resize-max", "168"]
+    argv += ["--descriptors", f"{tmp_path / 'd2'}/", "--output", str(tmp_path / "p.txt")]
+    assert main([*argv, "--weights", str(fill_rule_weights)]) == 0
+    assert (tmp_path / "d2" / "global-feats-megaloc-max168.h5").is_file()
+    assert len(read_pairs(tmp_path / "p.txt")) == 3
+
+
 # ----------------------------------------------------------------------------- extract (G8, G9)
 
 

@@ -123,3 +123,25 @@ def test_missing_train_extra_is_named_before_any_work(tmp_path, monkeypatch, cap
     err = capsys.readouterr().err
     assert "megaloc-train needs scipy: pip install 'megaloc_sfm[train]'" in err, err
     assert not out.exists()
+
+
+def test_resume_of_a_run_older_than_its_options_goes_on_as_it_began(tmp_path):
+    """A config.yaml written before init, train.dropout and val.without_positive existed: the
+    resume keeps what the run did (no dropout, queries without positive left out), and asking
+    for exactly that is no change."""
+    from megaloc_sfm.config import ConfigError, save_yaml
+    from megaloc_sfm.train.options import normalise
+    from megaloc_sfm.train.resume import resume_conf
+
+    conf = normalise({"datasets": [{"type": "folders", "root": str(tmp_path)}]})
+    del conf["init"], conf["train"]["dropout"], conf["val"]["without_positive"]
+    run = tmp_path / "run"
+    run.mkdir()
+    save_yaml(conf, run / "config.yaml")
+    same = {"train": {"dropout": 0.0}, "val": {"without_positive": "skip"}, "init": "megaloc"}
+    saved, changes = resume_conf(run, same)
+    assert changes == {}
+    assert (saved["init"], saved["train"]["dropout"]) == ("megaloc", 0.0)
+    assert saved["val"]["without_positive"] == "skip"
+    with pytest.raises(ConfigError, match=r"train\.dropout 0\.3 \(run: 0\.0\)"):
+        resume_conf(run, {"train": {"dropout": 0.3}})

@@ -22,7 +22,7 @@ from typing import Any
 
 import pycolmap
 
-from ..config import merge_conf, save_yaml
+from ..config import ConfigError, merge_conf, save_yaml
 from . import features, matching, reconstruction
 from .checks import writable_folder
 from .descriptors_stage import descriptors_stage, needs_model
@@ -169,6 +169,8 @@ def main(
     """
     conf = merge_conf(default_conf, conf)
     check_conf(conf)
+    if conf["pairs_file"] is not None:  # saved absolute: config.yaml reruns from anywhere
+        conf["pairs_file"] = str(Path(conf["pairs_file"]).absolute())
     images, outputs = Path(images), Path(outputs)
     writable_folder(outputs, "--outputs")
     names = scan_images(images, outputs, image_list)
@@ -216,7 +218,13 @@ def _check(
     img_key = _images_key(images, names)
     ident, known = (None, None)
     if conf["retrieval"] == "file":  # its names, before anything is written
-        file_pairs(Path(conf["pairs_file"]), names)
+        given = Path(conf["pairs_file"])
+        if given.resolve() == (outputs / pairs_name(conf)).resolve():
+            raise ConfigError(
+                f"option 'pairs_file' is {given}, the copy this pipeline writes of the pairs "
+                "file it is given; give the pairs file you made (megaloc-pairs, hloc, COLMAP)"
+            )
+        file_pairs(given, names)
     if conf["retrieval"] == "megaloc":  # missing weights: exit status 2 before anything is written
         ident, known = weights_identity(weights, model, run.state.note("weights"))
         stale, desc = desc_path in replaced, conf["descriptors"]
@@ -266,6 +274,12 @@ def _stages(
     pair_inputs = {"megaloc": [desc_path], "file": [Path(str(conf["pairs_file"]))]}
     pair_inputs = pair_inputs.get(retrieval, [])
     pairs_key = fingerprint({"p": pair_conf, "names": names}, pair_inputs)
+    # folders made before the key held only what the retrieval reads: their record stands,
+    # so that an unchanged run matches nothing again
+    legacy = {k: conf[k] for k in ("retrieval", "num_pairs", "sequential_overlap", "pairs")}
+    legacy_key = fingerprint({"p": legacy, "names": names}, pair_inputs)
+    if retrieval != "file" and run.state.is_done("pairs", legacy_key, [pairs_path]):
+        pairs_key = legacy_key
 
     def make_pairs() -> dict[str, Any]:
         if retrieval == "megaloc":

@@ -96,6 +96,39 @@ def _show(value: Any) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
+#: options added since runs were first written, with the behaviour of the runs without them
+LEGACY: dict[str, Any] = {
+    "init": "megaloc",  # runs always started from a MegaLoc checkpoint
+    "train.dropout": 0.0,  # SALAD's dropout was an Identity
+    "val.without_positive": "skip",  # validation left those queries out
+}
+LEGACY_DATASET: dict[str, dict[str, Any]] = {"gsv_cities": {"same_city": False}}
+
+
+def fill_legacy(raw: dict[str, Any], path: Path) -> dict[str, Any]:
+    """A saved configuration with the options it predates set to what the run did then (in
+    place), so that a resume goes on as the run began; logs what it filled in."""
+    filled = []
+    for key, value in LEGACY.items():
+        *groups, name = key.split(".")
+        node: Any = raw
+        for part in groups:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict) and name not in node:
+            node[name] = value
+            filled.append(f"{key}={value}")
+    for i, entry in enumerate(raw.get("datasets") or []):
+        for key, value in LEGACY_DATASET.get(
+            entry.get("type") if isinstance(entry, dict) else "", {}
+        ).items():
+            if key not in entry:
+                entry[key] = value
+                filled.append(f"datasets.{i}.{key}={value}")
+    if filled:
+        logger.info("%s predates %s: the run goes on as it began", path, ", ".join(filled))
+    return raw
+
+
 def resume_conf(output: Path, user: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """The configuration of the run in ``output``, with the safe changes of ``user`` applied.
 
@@ -105,6 +138,8 @@ def resume_conf(output: Path, user: dict[str, Any]) -> tuple[dict[str, Any], dic
     """
     path = output / ckpt.CONFIG_FILE
     raw = load_yaml(path)
+    if isinstance(raw, dict):
+        fill_legacy(raw, path)
     try:
         saved = normalise(raw, where="conf")
     except ConfigError as err:
