@@ -8,12 +8,10 @@ be left unreadable), so the descriptor file is never written in place:
    so a journal file is either complete or absent.
 2. Journals are *folded* into the HDF5 file by copying it to
    ``FILE.h5.partial/fold.h5.tmp``, adding the journals' entries there and
-   ``os.replace``-ing the copy onto ``FILE.h5``; only then are the journals
-   deleted. A kill at any step leaves either the old or the new file, plus
-   journals that are folded again (their entries replace the file's, with the same values).
-   A journal entry of a name already in the file replaces it (an image that changed
-   since it was extracted); each entry carries the fingerprint of its source file
-   (group attributes ``source_size``, ``source_mtime_ns``).
+   ``os.replace``-ing the copy onto ``FILE.h5``; only then are the journals deleted. A kill
+   at any step leaves the old or the new file, plus journals that are folded again. A journal
+   entry replaces the file's entry of its name (an image changed since it was extracted);
+   each carries its source file's fingerprint (``source_size``, ``source_mtime_ns``).
 3. Folding happens at the start of a resumed run, at the end of a run, and
    whenever the journal holds at least ``max(fold_every, entries in FILE.h5)``
    descriptors (the geometric rule keeps the total copying within about twice
@@ -203,8 +201,7 @@ class DescriptorWriter:
         self.output = Path(output)
         self.overwrite = overwrite
         self.attrs = dict(attrs)
-        ok = isinstance(fold_every, int) and not isinstance(fold_every, bool)
-        if not ok or fold_every < 1:  # was clamped to 1: --fold-every -5 passed silently
+        if isinstance(fold_every, bool) or not isinstance(fold_every, int) or fold_every < 1:
             raise ConfigError(f"fold_every must be an integer >= 1, not {fold_every!r}")
         self.fold_every = fold_every
         self.hint = hint
