@@ -99,10 +99,9 @@ def _override_value(item: str, raw: str) -> Any:
     try:
         return yaml.safe_load(raw)
     except yaml.YAMLError as err:
-        why = getattr(err, "problem", None) or " ".join(str(err).split())
         raise ConfigError(
-            f"override '{item}': the value is not valid YAML ({why}); close the bracket or "
-            "quote, or quote the whole value (e.g. 'key=\"[text\"')"
+            f"override '{item}': the value is not valid YAML ({yaml_problem(err)}); close the "
+            "bracket or quote, or quote the whole value (e.g. 'key=\"[text\"')"
         ) from None
 
 

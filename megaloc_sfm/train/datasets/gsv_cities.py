@@ -96,8 +96,6 @@ class GSVCitiesSource(GroupSource):
         min_images: int = 4,
         same_city: bool = True,
     ) -> None:
-        if not isinstance(same_city, bool):
-            raise DatasetError(f"gsv_cities: same_city must be true or false, got {same_city!r}")
         self.root = require_dir(root, "GSV-Cities dataset")
         if not cities:
             cities = sorted(p.stem for p in (self.root / "Dataframes").glob("*.csv"))
@@ -112,6 +110,7 @@ class GSVCitiesSource(GroupSource):
             self.by_city.append(kept)
         self.same_city = same_city
         self._mixed_warned = False
+        self._fits: dict[tuple[int, int], list[list[list[ImageRef]]]] = {}  # (places, per_place)
         missing = [r.path for g in self.groups[:50] for r in g if not r.path.is_file()]
         if missing:
             raise DatasetError(f"GSV-Cities image not found: {missing[0]} (wrong root?)")
@@ -121,8 +120,10 @@ class GSVCitiesSource(GroupSource):
         cities with ``same_city: false`` or when no city has ``places`` usable places."""
         if not self.same_city:
             return sample_groups(rng, self.groups, places, per_place)
-        usable = [[g for g in groups if len(g) >= per_place] for groups in self.by_city]
-        fits = [u for u in usable if len(u) >= places]
+        fits = self._fits.get((places, per_place))
+        if fits is None:  # the same shape every iteration: filter the cities once
+            usable = [[g for g in groups if len(g) >= per_place] for groups in self.by_city]
+            fits = self._fits[places, per_place] = [u for u in usable if len(u) >= places]
         if not fits:
             if not self._mixed_warned:
                 logger.warning(
