@@ -349,14 +349,16 @@ def main(
 ) -> Path:
     """hloc's ``main(conf, image_dir, export_dir)``: :func:`run`, returning the file written.
 
-    ``output`` is the descriptor file (``.h5``/``.hdf5``), or a folder (existing, or
-    a name ending with ``/``): the file is then ``output / (conf["output"] + ".h5")``,
-    e.g. ``global-feats-megaloc.h5``, as hloc names its exports. Other keyword
-    arguments are :func:`run`'s.
+    ``output`` is the descriptor file (a name ending with ``.h5``/``.hdf5``), or else
+    a folder, made if missing, as hloc's ``export_dir``: the file is then
+    ``output / (conf["output"] + ".h5")``, e.g. ``global-feats-megaloc.h5``, as hloc
+    names its exports. Other keyword arguments are :func:`run`'s.
     """
     conf = get_conf(conf)
     raw = os.fspath(output)
-    if raw.endswith(("/", os.sep)) or Path(raw).is_dir():
+    path = Path(raw)
+    named_file = path.suffix.lower() in (".h5", ".hdf5") or (path.exists() and not path.is_dir())
+    if raw.endswith(("/", os.sep)) or path.is_dir() or not named_file:
         output = Path(raw) / f"{conf['output']}.h5"
         logger.info("output %s is a folder: writing %s", raw, output)
     check_output(output, "output")

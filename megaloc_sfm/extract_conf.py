@@ -169,7 +169,9 @@ def _check_types(conf: Mapping[str, Any]) -> None:
 def target_size(height: int, width: int, prep: Mapping[str, Any]) -> tuple[int, int]:
     """The network input size ``(H, W)`` for an image of ``height x width``.
 
-    Both sides are multiples of 14 with at least 65 patches in all.
+    Both sides are multiples of 14 with at least 65 patches in all; an image
+    too small for that is enlarged with its aspect ratio kept (a portrait image
+    stays portrait).
     """
     if prep["resize"] is not None:
         side = max(1, round(prep["resize"] / PATCH)) * PATCH
@@ -179,15 +181,13 @@ def target_size(height: int, width: int, prep: Mapping[str, Any]) -> tuple[int, 
         scale = prep["resize_max"] / max(height, width)
         if scale > 1.0 and not prep["resize_force"]:
             scale = 1.0
-    ph = max(1, round(height * scale / PATCH))
-    pw = max(1, round(width * scale / PATCH))
-    if ph * pw < MIN_PATCHES:  # very small or elongated images: grow the short side
-        if ph <= pw:
-            ph = max(ph, math.ceil(MIN_PATCHES / pw))
-        else:
-            pw = max(pw, math.ceil(MIN_PATCHES / ph))
-        while ph * pw < MIN_PATCHES:
-            ph, pw = ph + 1, pw + 1
+    hs, ws = height * scale / PATCH, width * scale / PATCH  # sides in patches
+    ph, pw = max(1, round(hs)), max(1, round(ws))
+    if ph * pw < MIN_PATCHES:
+        # very small images: enlarge both sides by one factor, so the aspect ratio and
+        # the orientation are kept (ceil of each side: the product reaches the minimum)
+        grow = math.sqrt(MIN_PATCHES / (hs * ws))
+        ph, pw = max(1, math.ceil(hs * grow)), max(1, math.ceil(ws * grow))
     return ph * PATCH, pw * PATCH
 
 

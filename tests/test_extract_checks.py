@@ -179,3 +179,20 @@ def test_entries_another_tool_appended_are_described_again(
             del fd["a.jpg"].attrs[k]
     report = run(conf, images, out, model=fill_rule_model, weights_info=info)
     assert report.extracted == [] and sorted(report.skipped) == ["a.jpg", "b.jpg"]
+
+
+def test_small_images_are_enlarged_with_their_aspect_kept() -> None:
+    from megaloc_sfm.extract_conf import MIN_PATCHES, target_size
+
+    prep = get_conf("megaloc-max512")["preprocessing"]
+    for h, w in [(100, 50), (50, 100), (90, 90), (112, 84), (84, 112), (20, 3000), (1, 1)]:
+        th, tw = target_size(h, w, prep)
+        assert th % 14 == 0 and tw % 14 == 0
+        assert (th // 14) * (tw // 14) >= MIN_PATCHES
+        # a portrait image stays portrait, a square one square, a landscape one landscape
+        assert (th > tw) == (h > w) and (th == tw) == (h == w), (h, w, th, tw)
+    # the aspect ratio within one patch of rounding
+    th, tw = target_size(100, 50, prep)
+    assert abs(th / tw - 2.0) < 0.25
+    # an image big enough is not enlarged
+    assert target_size(120, 160, prep) == (126, 154)

@@ -92,6 +92,9 @@ def test_shipped_configs_are_valid() -> None:
         # --num would be silently overridden; COLMAP matches each unordered pair once
         ({"pairs": {"num": 5}}, "option 'pairs.num' is megaloc-sfm's own: set num_pairs"),
         ({"pairs": {"unique": False}}, "option 'pairs.unique' is megaloc-sfm's own"),
+        # names the pipeline sets itself would be accepted and silently not read
+        ({"pairs": {"output": "x"}}, "option 'pairs.output' is megaloc-sfm's own"),
+        ({"descriptors": {"conf": {"output": "y"}}}, "'descriptors.conf.output' is not read"),
         ({"retrieval": "file"}, "retrieval file needs option 'pairs_file'"),
     ],
 )

@@ -140,6 +140,9 @@ def test_extract_main_writes_the_presets_file_in_a_folder(tmp_path, data_dir, fi
     ]
     new = extract.main(conf, images, f"{tmp_path}/new/", model=fill_rule_model)
     assert new == tmp_path / "new" / "global-feats-megaloc-max168.h5" and new.is_file()
+    # hloc passes its export_dir as a Path, which has no trailing "/": a folder yet to be made
+    made = extract.main(conf, images, tmp_path / "outputs" / "demo", model=fill_rule_model)
+    assert made == tmp_path / "outputs/demo/global-feats-megaloc-max168.h5" and made.is_file()
     (export / "notes.txt").write_text("x")
     with pytest.raises(extract.ExtractError, match=r"^output must be an HDF5 file path"):
         extract.main(conf, images, export / "notes.txt", model=fill_rule_model)

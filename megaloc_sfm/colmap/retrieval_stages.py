@@ -33,7 +33,13 @@ def checked_descriptor_conf(desc: Mapping[str, Any]) -> dict[str, Any]:
         base = extract.get_conf(preset)
     except ConfigError as err:
         raise ConfigError(f"option 'descriptors.preset': {err}") from None
-    conf = merge_conf(base, desc.get("conf") or {}, "descriptors.conf")
+    overrides = desc.get("conf") or {}
+    if isinstance(overrides, Mapping) and "output" in overrides:
+        raise ConfigError(
+            "option 'descriptors.conf.output' is not read: the descriptor file's name is set "
+            "by the pipeline (global-feats-*.h5 in the outputs folder); leave it out"
+        )
+    conf = merge_conf(base, overrides, "descriptors.conf")
     for key, low in (("batch_size", 1), ("num_workers", 0), ("fold_every", 1)):
         integer(conf[key], f"descriptors.conf.{key}", low)
     boolean(conf["as_half"], "descriptors.conf.as_half")

@@ -104,6 +104,7 @@ def check_conf(conf: Mapping[str, Any]) -> None:
     owned = {
         "num": "set num_pairs (--num) instead",
         "unique": "its pairs are always unique (COLMAP matches a pair once)",
+        "output": "the pairs file is named by the pipeline, in the outputs folder",
     }
     for key, why in owned.items():
         if isinstance(conf["pairs"], Mapping) and key in conf["pairs"]:
