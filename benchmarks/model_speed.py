@@ -31,7 +31,6 @@ import argparse
 import copy
 import json
 import platform
-import resource
 import subprocess
 import sys
 import time
@@ -147,7 +146,10 @@ def peak_rss_mb() -> float:
     try:
         return _status_mb("VmHWM")
     except OSError:
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        import resource  # POSIX only; ru_maxrss is in bytes on macOS, in kB elsewhere
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return peak / 2**20 if sys.platform == "darwin" else peak / 1024
 
 
 def _status_mb(key: str) -> float:

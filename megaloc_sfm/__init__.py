@@ -1,7 +1,8 @@
 """MegaLoc retrieval for 3D vision pipelines.
 
-``from megaloc_sfm import MegaLoc`` gives the model; the stages (``extract``,
-``pairs``, ``colmap``, ``train``, ``evaluate``) each have a ``main`` function.
+``from megaloc_sfm import MegaLoc`` gives the model. Each stage has a ``main``
+function: ``extract``, ``merge``, ``pairs``, ``evaluate``, ``colmap.sfm``,
+``colmap.localize`` and ``train.loop``.
 The named configurations (``--config sfm_global``) ship in ``megaloc_sfm/configs/``;
 ``megaloc_sfm.config.bundled_configs()`` lists them. MIT licence (see LICENSE).
 """

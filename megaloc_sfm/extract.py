@@ -32,7 +32,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from .extract_conf import (
     confs,
@@ -64,6 +63,7 @@ from .extract_io import (
 from .extract_plan import fold_left_journal, foreign_entries, pending, plan
 from .io.h5 import list_names, read_attrs, read_fingerprints
 from .io.images import ImageReadError, list_images, read_image
+from .progress import Progress
 
 __all__ = [
     "PRECISIONS",
@@ -305,7 +305,7 @@ def _extract(
         report.extracted.extend(batch)
         bar.update(len(items))
 
-    with tqdm(total=len(todo), unit="img", desc="megaloc-extract", disable=None) as bar:
+    with Progress(len(todo), "megaloc-extract", "img", log=logger) as bar:
         for name, tensor, size, error in loader:
             if tensor is None:
                 logger.warning("%s: no descriptor", error)

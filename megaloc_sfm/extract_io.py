@@ -18,9 +18,9 @@ be left unreadable), so the descriptor file is never written in place:
    the file's final size).
 
 ``FILE.h5.partial/meta.json`` records the attributes of the run that started
-the journal, so that a run with other weights or preprocessing is refused even
-before anything was folded; ``FILE.h5.partial/lock`` keeps two runs from
-writing the same file at once.
+the journal (a run with other weights or preprocessing is refused even before
+anything was folded); ``FILE.h5.partial/lock`` keeps two runs from writing the
+same file at once (where the system has ``fcntl``).
 """
 
 from __future__ import annotations
@@ -344,11 +344,13 @@ class DescriptorWriter:
     # -- locking ---------------------------------------------------------------------------------
 
     def _acquire_lock(self) -> None:
+        f = open(self.dir / "lock", "a+")  # noqa: SIM115 - held for the writer's lifetime
         try:
             import fcntl
-        except ImportError:  # pragma: no cover - not POSIX
+        except ImportError:  # not POSIX (Windows): the writer works, unlocked
+            logger.warning("no file locks here (fcntl): one writer of %s at a time", self.output)
+            self._lock = f
             return
-        f = open(self.dir / "lock", "a+")  # noqa: SIM115 - held for the writer's lifetime
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:
@@ -367,9 +369,7 @@ class DescriptorWriter:
             self._lock = None
 
 
-# File descriptors of the locks this process holds. A flock is shared with forked children
-# (DataLoader workers); they call release_inherited_locks() so that only the writer holds it.
-_HELD_LOCKS: set[int] = set()
+_HELD_LOCKS: set[int] = set()  # our locks' descriptors; forked children (workers) close them
 
 
 def release_inherited_locks() -> None:

@@ -157,7 +157,7 @@ def retrieve(
     most = len(db) if inside < len(queries) else len(db) - 1
     if num > most:
         logger.warning(
-            "--num %d is more than the %d database image(s) available per query; using %d%s",
+            "num %d (--num) is more than the %d database image(s) available per query; using %d%s",
             num,
             most,
             most,

@@ -54,6 +54,11 @@ def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
         raise ConfigError(f"conf.index must be 'torch' or 'faiss', not {out['index']!r}")
     if out["precision"] not in ("fp32", "bf16"):
         raise ConfigError(f"conf.precision must be 'fp32' or 'bf16', not {out['precision']!r}")
+    if out["index"] == "faiss" and out["precision"] != "fp32":
+        raise ConfigError(
+            f"conf.precision {out['precision']} is the torch index's: conf.index faiss computes "
+            "in float32; leave conf.precision at fp32 or use conf.index torch"
+        )
     check_device_name(out["device"])
     for key, low in (("num", 0), ("sequential", 0), ("nprobe", 1)):
         out[key] = _integer(out[key], key, low)

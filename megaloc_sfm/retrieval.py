@@ -312,7 +312,7 @@ def topk(
     dtype = db_dev.dtype  # bfloat16 or float32: the scanned copy's
     blocks = range(0, Nq, qb)
     with exact_fp32():  # float32 products stay float32 (no TF32) whatever the caller set
-        for q0 in tqdm(blocks, desc="top-k", unit="block", disable=not progress):
+        for q0 in tqdm(blocks, desc="top-k", unit="block", disable=None if progress else True):
             q = query[q0 : q0 + qb].to(dev, dtype=torch.float32)
             ex = exclude[q0 : q0 + qb].to(dev) if exclude is not None else None
             if not bf16:

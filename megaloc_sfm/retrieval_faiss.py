@@ -137,7 +137,8 @@ def faiss_topk(
     index = build_index(d, factory, nprobe) if index is None else index
     out_v = np.full((Nq, k), -math.inf, np.float32)
     out_i = np.full((Nq, k), -1, np.int64)
-    for s in tqdm(range(0, Nq, batch), desc="faiss", unit="block", disable=not progress):
+    blocks = range(0, Nq, batch)
+    for s in tqdm(blocks, desc="faiss", unit="block", disable=None if progress else True):
         rows = np.arange(s, min(s + batch, Nq))
         width = kk
         while rows.size:

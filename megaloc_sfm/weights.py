@@ -158,7 +158,10 @@ def _from_hub() -> WeightsInfo:
             path = Path(cached)
         else:
             if not offline:
-                logger.info("downloading %s/%s from the Hugging Face hub", HUB_REPO, HUB_FILE)
+                logger.info(
+                    "downloading %s/%s from the Hugging Face hub (with no network, the hub "
+                    "retries for about 25 s; --weights PATH needs none)", HUB_REPO, HUB_FILE,
+                )  # fmt: skip
             path = Path(hf_hub_download(HUB_REPO, HUB_FILE, local_files_only=offline))
     except Exception as err:  # the hub raises many types: offline, DNS, HTTP, missing cache
         mode = "the local Hugging Face cache (HF_HUB_OFFLINE is set)" if offline else "the hub"

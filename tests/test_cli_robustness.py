@@ -314,3 +314,20 @@ def test_descriptor_writer_refuses_fold_every_below_one(tmp_path, fold_every):
     with pytest.raises(UserError, match=r"fold_every must be an integer >= 1"):
         DescriptorWriter(tmp_path / "o.h5", {"model": "megaloc"}, fold_every=fold_every)
     assert os.listdir(tmp_path) == []
+
+
+def test_the_hubs_retry_warnings_stay_quiet_under_the_cli() -> None:
+    """Offline, huggingface_hub warns at each retry (twice: its handler and ours)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import logging, os; os.environ.pop('HF_HUB_VERBOSITY', None)\n"
+        "from megaloc_sfm.cli.common import setup_logging\n"
+        "setup_logging()\n"
+        "import huggingface_hub.file_download  # what hf_hub_download loads\n"
+        "logging.getLogger('huggingface_hub.utils._http').warning('Retrying in 1s [Retry 1/5].')\n"
+        "logging.getLogger('megaloc_sfm.weights').warning('ours')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "Retrying" not in out.stderr and "ours" in out.stderr

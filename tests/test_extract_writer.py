@@ -290,3 +290,20 @@ def test_a_full_disk_is_one_line_before_hdf5_writes(tmp_path: Path, monkeypatch)
     with pytest.raises(space.NoSpaceError, match="merging into"):
         merge(None, [out], tmp_path / "m.h5")
     assert not list(tmp_path.glob("m.h5*"))
+
+
+def test_a_system_without_fcntl_still_gets_its_descriptors(
+    tmp_path: Path, monkeypatch, caplog
+) -> None:
+    """Windows has no fcntl: the writer runs unlocked (with a warning) and still folds."""
+    from megaloc_sfm.extract_io import DescriptorWriter
+
+    monkeypatch.setitem(sys.modules, "fcntl", None)  # `import fcntl` raises ImportError
+    out = tmp_path / "w.h5"
+    w = DescriptorWriter(out, ATTRS, fold_every=10**6)
+    with caplog.at_level("WARNING"):
+        w.open()
+    assert "no file locks here (fcntl)" in caplog.text
+    w.add(NAMES3, np.stack([_expected(x) for x in NAMES3]), np.zeros((3, 2)))
+    w.close()
+    assert read_descriptors(out)[0] == NAMES3 and not journal_dir(out).exists()

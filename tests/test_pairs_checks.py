@@ -20,6 +20,8 @@ from megaloc_sfm.io.pairs import PairsFileError, write_pairs
         (["--query-prefix", "nothere/"], "starts with 'nothere/'"),
         (["--db-list", "MISSING"], "image list not found"),
         (["--min-score", "2"], "no pair found"),
+        # FAISS computes in float32: bf16 would be silently ignored
+        (["--index", "faiss", "--precision", "bf16"], "--index faiss computes in float32"),
     ],
 )
 def test_errors_are_one_line_user_errors(scene, capsys, extra, message):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -78,6 +79,12 @@ def setup_logging(verbose: bool = False) -> None:
     )
     for name in QUIET_LOGGERS:
         logging.getLogger(name).setLevel(logging.INFO if verbose else logging.WARNING)
+    # huggingface_hub sets its own level (and handler) when imported, from HF_HUB_VERBOSITY:
+    # offline, its retries would print each warning twice, a dozen times, before our one line
+    os.environ.setdefault("HF_HUB_VERBOSITY", "info" if verbose else "error")
+    if "huggingface_hub" in sys.modules:  # imported already: its level is set
+        level = os.environ["HF_HUB_VERBOSITY"].upper()
+        logging.getLogger("huggingface_hub").setLevel(getattr(logging, level, logging.ERROR))
 
 
 def _parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:

@@ -22,7 +22,7 @@ from ..errors import UserError
 
 try:
     import fcntl
-except ImportError:  # pragma: no cover - not POSIX: nothing is locked
+except ImportError:  # not POSIX (Windows): nothing is locked, with a warning
     fcntl = None  # type: ignore[assignment]
 
 logger = logging.getLogger(__name__)
@@ -65,7 +65,7 @@ if hasattr(os, "register_at_fork"):
 
 def _try_lock(f: IO[bytes], shared: bool) -> bool:
     """A non-blocking ``flock`` on ``f``; False when another process holds a conflicting one."""
-    if fcntl is None:  # pragma: no cover - not POSIX
+    if fcntl is None:  # not POSIX
         return True
     try:
         fcntl.flock(f.fileno(), (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
@@ -100,6 +100,8 @@ def hold_outputs(folder: Path) -> Iterator[Path]:
             megaloc-localize reads the model in it.
     """
     path = lock_file(folder)
+    if fcntl is None:
+        logger.warning("no file locks here (fcntl): run one megaloc-sfm in %s at a time", folder)
     f = open(path, "ab")  # noqa: SIM115 - closed by _holding
     if not _try_lock(f, shared=False):
         f.close()

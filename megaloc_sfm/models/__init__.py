@@ -1,4 +1,4 @@
-"""Models: the registry maps a model name to its class (the CLI choices read it)."""
+"""Models: the registry maps a model name to its class (the extract conf's ``model`` checks it)."""
 
 from __future__ import annotations
 

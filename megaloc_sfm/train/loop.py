@@ -282,7 +282,7 @@ class _Run:
             range(step, tc["iterations"]),
             initial=step,
             total=tc["iterations"],
-            disable=not info.is_main,
+            disable=None if info.is_main else True,
             desc="train",
         )
         try:
