@@ -11,7 +11,7 @@ from conftest import copy_images, unit, write_h5
 
 from megaloc_sfm import pairs as stage
 from megaloc_sfm.cli.pairs import main as cli
-from megaloc_sfm.io.pairs import PairsFileError, write_pairs
+from megaloc_sfm.io.pairs import PairsFileError, read_pairs, write_pairs
 
 
 @pytest.mark.parametrize(
@@ -208,3 +208,19 @@ def test_picture_folders_tell_a_runs_leftovers_from_the_users_files(tmp_path):
     assert sorted(p.name for p in folder.iterdir()) == [
         ".megaloc-pictures.partial", "notes.txt", "rows",
     ]  # fmt: skip
+
+
+def test_descriptor_files_that_disagree_on_a_name_are_refused(tmp_path, capsys):
+    """--descriptors a.h5 b.h5 is one collection, as merged: a stale copy must not win."""
+    v = unit(5, 16, seed=4)
+    a = write_h5(tmp_path / "a.h5", {f"im{i}.jpg": v[i] for i in range(3)})
+    same = write_h5(tmp_path / "same.h5", {"im2.jpg": v[2] + 5e-6, "im3.jpg": v[3]})
+    stale = write_h5(tmp_path / "stale.h5", {"im2.jpg": -v[2], "im4.jpg": v[4]})
+    out = tmp_path / "p.txt"
+    base = ["--num", "2", "--output", str(out)]
+    assert cli(["--descriptors", str(a), str(same), *base]) == 0  # equal copies are one image
+    assert len(read_pairs(out)) == 4 * 2 - 3  # 4 images, unique pairs
+    for files in ((a, stale), (stale, a)):
+        assert cli(["--descriptors", *map(str, files), *base, "--overwrite"]) == 1
+        err = capsys.readouterr().err
+        assert "'im2.jpg' is in" in err and "different descriptors" in err, err

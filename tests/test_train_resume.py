@@ -114,3 +114,31 @@ def test_data_error_mid_run_saves_the_run_first(
     assert "the data went away" in last and "the run is saved at iteration 1" in last, last
     assert ckpt.load_checkpoint(out)["step"] == 1  # kept, and resumable
     assert {ckpt.CONFIG_FILE, ckpt.MODEL_FILE, ckpt.METRICS_FILE} <= {p.name for p in out.iterdir()}
+
+
+def test_a_gsv_cities_run_resumes_with_the_sampling_it_began_with(
+    tmp_path, data_dir, fill_rule_weights, capsys
+):
+    """Dataset entries are saved with their defaults: a resume cannot take same_city (or
+    any later default) as missing, which only runs older than same_city may be."""
+    from megaloc_sfm.cli.train import main
+    from megaloc_sfm.train.resume import resume_conf
+
+    photos = toydata.load_photos(sorted((data_dir / "lund" / "images").glob("*.jpg"))[:6])
+    gsv = toydata.make_gsv_cities(tmp_path / "gsv", photos)
+    run = tmp_path / "run"
+    args = [*tiny_train_args(gsv, fill_rule_weights), "--iterations", "1"]
+    args[1] = f"gsv_cities:{gsv}"
+    assert main([*args, "--output", str(run)]) == 0
+    saved = yaml.safe_load((run / ckpt.CONFIG_FILE).read_text())
+    assert saved["datasets"][0]["same_city"] is True  # saved with the default of its day
+    assert resume_conf(run, {})[0]["datasets"][0]["same_city"] is True
+
+    # a run older than same_city (its config has no init either) goes on mixing cities
+    del saved["init"], saved["datasets"][0]["same_city"]
+    (run / ckpt.CONFIG_FILE).write_text(yaml.safe_dump(saved))
+    assert resume_conf(run, {})[0]["datasets"][0]["same_city"] is False
+    # and the refusal of the command line's dataset names the option that differs
+    capsys.readouterr()
+    assert main(["--output", str(run), "--resume", "--dataset", f"gsv_cities:{gsv}"]) == 1
+    assert "datasets.0.same_city True (run: False)" in capsys.readouterr().err

@@ -107,16 +107,18 @@ def read_descriptors(
 
     Args:
         paths: one file or a list of files (e.g. shards); a name found in
-            several files is taken from the first.
+            several files must have the same descriptor in each (within 1e-5).
         names: the names to read, in this order; None reads every name, sorted.
     Returns:
         ``(names, descriptors)`` with descriptors float32 ``[N, D]``.
     """
     files = [Path(paths)] if isinstance(paths, str | Path) else [Path(p) for p in paths]
     where: dict[str, Path] = {}
+    copies: dict[str, list[Path]] = {}  # names found again in later files
     for f in files:
         for n in list_names(f, key):
-            where.setdefault(n, f)
+            if where.setdefault(n, f) != f:
+                copies.setdefault(n, []).append(f)
     if names is None:
         wanted = sorted(where)
     else:
@@ -147,7 +149,36 @@ def read_descriptors(
                     )
                 ds.read(h5py.h5s.ALL, h5py.h5s.ALL, out[i])
     assert out is not None
+    _check_copies(wanted, out, where, copies, key)
     return wanted, out
+
+
+def _check_copies(
+    wanted: list[str],
+    out: np.ndarray,
+    where: dict[str, Path],
+    copies: dict[str, list[Path]],
+    key: str,
+    atol: float = 1e-5,
+) -> None:
+    """Refuse a name whose copies in several files differ (a stale shard would win silently).
+
+    ``atol`` as megaloc-merge's default; 1e-3 more where a copy is float16.
+    """
+    for i, n in enumerate(wanted):
+        if n not in copies:
+            continue
+        with _open(where[n]) as fd:
+            half = fd[n][key].dtype == np.float16
+        for f in copies[n]:
+            with _open(f) as fd:
+                other = fd[n][key][()]
+            tol = atol + (1e-3 if half or other.dtype == np.float16 else 0.0)
+            if other.shape != out[i].shape or not np.allclose(other, out[i], rtol=0, atol=tol):
+                raise DescriptorFileError(
+                    f"{n!r} is in {where[n]} and {f} with different descriptors; give only "
+                    "one of them (megaloc-merge joins files and names every such conflict)"
+                )
 
 
 def _shape_message(

@@ -40,7 +40,7 @@ from .options import (  # noqa: F401 - re-exported: the stage's options live in 
     lr_factor,
     normalise,
 )
-from .resume import check_world_size
+from .resume import check_world_size, full_dataset
 
 logger = logging.getLogger(__name__)
 
@@ -197,6 +197,8 @@ def main(
         if info.is_main:
             if not resume:
                 conf["weights"] = str(winfo.path)  # the record of where the run started
+                # every dataset option saved, so a resume never reads a later default
+                conf["datasets"] = [full_dataset(d) for d in conf["datasets"]]
                 absolute_paths(conf)  # --resume works from any working directory
             if not resume or changes:
                 save_yaml(conf, output / ckpt.CONFIG_FILE)

@@ -66,8 +66,8 @@ def _assign(conf: dict[str, Any], key: str, value: Any) -> None:
     node[last] = value
 
 
-def _full_dataset(spec: Any) -> Any:
-    """A dataset entry with its module's defaults filled in, for comparing entries."""
+def full_dataset(spec: Any) -> Any:
+    """A dataset entry with its module's defaults filled in (saved so, and compared so)."""
     if not isinstance(spec, dict) or not isinstance(spec.get("type"), str):
         return spec
     try:
@@ -96,6 +96,18 @@ def _show(value: Any) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
+def _differences(key: str, new: Any, old: Any) -> list[str]:
+    """``key NEW (run: OLD)`` for each differing leaf, down into dicts and equal-length lists."""
+    if isinstance(new, dict) and isinstance(old, dict):
+        keys = list(dict.fromkeys([*old, *new]))
+        pairs = [(f"{key}.{k}", new.get(k, "(unset)"), old.get(k, "(unset)")) for k in keys]
+    elif isinstance(new, list) and isinstance(old, list) and len(new) == len(old):
+        pairs = [(f"{key}.{i}", a, b) for i, (a, b) in enumerate(zip(new, old, strict=True))]
+    else:
+        return [f"{key} {_show(new)} (run: {_show(old)})"]
+    return [d for k, a, b in pairs if not same(a, b) for d in _differences(k, a, b)]
+
+
 #: options added since runs were first written, with the behaviour of the runs without them
 LEGACY: dict[str, Any] = {
     "init": "megaloc",  # runs always started from a MegaLoc checkpoint
@@ -109,6 +121,9 @@ def fill_legacy(raw: dict[str, Any], path: Path) -> dict[str, Any]:
     """A saved configuration with the options it predates set to what the run did then (in
     place), so that a resume goes on as the run began; logs what it filled in."""
     filled = []
+    # dataset entries were saved without their defaults until same_city came (with init):
+    # a file with init took the defaults of its day, which are today's
+    predates_same_city = "init" not in raw
     for key, value in LEGACY.items():
         *groups, name = key.split(".")
         node: Any = raw
@@ -117,7 +132,7 @@ def fill_legacy(raw: dict[str, Any], path: Path) -> dict[str, Any]:
         if isinstance(node, dict) and name not in node:
             node[name] = value
             filled.append(f"{key}={value}")
-    for i, entry in enumerate(raw.get("datasets") or []):
+    for i, entry in enumerate((raw.get("datasets") or []) if predates_same_city else []):
         for key, value in LEGACY_DATASET.get(
             entry.get("type") if isinstance(entry, dict) else "", {}
         ).items():
@@ -150,13 +165,13 @@ def resume_conf(output: Path, user: dict[str, Any]) -> tuple[dict[str, Any], dic
     for key in given_keys(user):
         new, old = lookup(mine, key), lookup(saved, key)
         if key == "datasets":
-            new, old = [_full_dataset(d) for d in new], [_full_dataset(d) for d in old]
+            new, old = [full_dataset(d) for d in new], [full_dataset(d) for d in old]
         if same(new, old):
             continue
         if key in SAFE_ON_RESUME:
             changes[key] = lookup(mine, key)
         else:
-            refused.append(f"{key} {_show(new)} (run: {_show(old)})")
+            refused += _differences(key, new, old)
     if refused:
         raise ConfigError(
             f"--resume continues {output} with its saved {path.name}, and the command line "
