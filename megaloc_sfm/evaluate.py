@@ -91,20 +91,23 @@ def write_predictions(
     db_names: Sequence[str],
     indices: np.ndarray,
     scores: np.ndarray,
-    positives: Sequence[np.ndarray],
+    positives: Sequence[np.ndarray | None],
 ) -> Path:
-    """Tab-separated ``query rank database score positive`` rows (positive: 1, 0, or - without
-    ground truth), one per query and rank, ranks from 1."""
+    """Tab-separated ``query rank database score positive`` rows, one per query and rank,
+    ranks from 1. positive: 1 or 0 for a query with ground truth (0 on every row of a query
+    that has no positive: a miss, framed red in the pictures), ``-`` where ``positives[i]``
+    is None (no ground truth for that query)."""
     lines = ["# query\trank\tdatabase\tscore\tpositive"]
     for qi, q in enumerate(query_names):
-        pos = {int(p) for p in positives[qi]}
+        truth = positives[qi]
+        pos = None if truth is None else {int(p) for p in truth}
         for r, (j, s) in enumerate(zip(indices[qi], scores[qi], strict=True), start=1):
             if j < 0:
                 break
-            flag = "-" if not pos else str(int(int(j) in pos))
+            flag = "-" if pos is None else str(int(int(j) in pos))
             lines.append(f"{q}\t{r}\t{db_names[int(j)]}\t{float(s):.6f}\t{flag}")
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n")
+    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
     tmp.replace(path)
     return path
 
@@ -321,7 +324,7 @@ def main(
     )
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_name(output.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
+    tmp.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     tmp.replace(output)
     logger.info("wrote %s", output)
     return output

@@ -211,7 +211,7 @@ def read_ground_truth_file(
     unknown_q: list[str] = []
     unknown_d: set[str] = set()
     try:
-        lines = path.read_text().splitlines()
+        lines = path.read_text(encoding="utf-8-sig").splitlines()  # a BOM is no name
     except (OSError, UnicodeDecodeError) as err:
         raise GroundTruthError(f"cannot read ground-truth file {path}: {err}") from err
     for line in lines:

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from .io.h5 import read_attrs
+from .io.images import normalise_name
 from .io.pairs import read_image_list
 from .pairs_conf import PairsError
 
@@ -29,8 +30,9 @@ def select_names(
 ) -> list[str]:
     """hloc's ``parse_names``: a prefix filter over ``pool``, else a list, else the pool.
 
-    Listed names in ``unreadable`` (images that could not be read, already reported)
-    are left out instead of refused.
+    Listed names are normalised as ``megaloc-extract --image-list`` normalises them
+    (``./a.jpg`` is ``a.jpg``). Listed names in ``unreadable`` (images that could not be
+    read, already reported) are left out instead of refused.
     """
     if prefix is not None:
         pre = (prefix,) if isinstance(prefix, str) else tuple(prefix)
@@ -45,7 +47,7 @@ def select_names(
         if isinstance(names, str | Path):
             out = read_image_list(names)
         else:
-            out = list(dict.fromkeys(names))
+            out = list(dict.fromkeys(normalise_name(str(n).strip()) for n in names))
         missing = sorted(set(out) - set(pool))
         if unreadable and missing:
             gone = set(missing) & set(unreadable)

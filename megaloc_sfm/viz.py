@@ -5,11 +5,13 @@
   truth), captioned with rank and score, as in the MegaLoc paper's figures;
 - the pair graph as an adjacency matrix, images sorted by name, and the rows
   of a pairs file (:mod:`megaloc_sfm.viz_pairs`, re-exported here);
-- a top-down view of a reconstruction (:mod:`megaloc_sfm.viz_sfm`, re-exported).
+- a top-down view of a reconstruction, and megaloc-localize's retrievals
+  (:mod:`megaloc_sfm.viz_sfm`, re-exported).
 
-Rows are drawn with OpenCV into arrays (so the frame colours are exact and
-testable); the matrix and the reconstruction plot use matplotlib with the Agg
-backend, selected inside the functions.
+Rows are drawn into arrays (so the frame colours are exact and testable), their
+captions with Pillow (:mod:`megaloc_sfm.plotting`: wrapped to each tile's width,
+non-Latin characters the font lacks written as escapes); the matrix and the
+reconstruction plot are matplotlib figures on a private Agg canvas.
 """
 
 from __future__ import annotations
@@ -22,20 +24,32 @@ from pathlib import Path
 
 import numpy as np
 
-from .viz_pairs import pair_matrix, plot_pair_matrix, save_pair_rows, visualize_pairs
-from .viz_sfm import plot_reconstruction_topdown, topdown_frame
+from .viz_pairs import (
+    PAIRS_ONLY_COLOR,
+    UNPAIRED_COLOR,
+    pair_matrix,
+    pair_partners,
+    plot_pair_matrix,
+    save_pair_rows,
+    visualize_pairs,
+)
+from .viz_sfm import plot_reconstruction_topdown, save_localization_rows, topdown_frame
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "NEGATIVE_COLOR",
+    "PAIRS_ONLY_COLOR",
     "POSITIVE_COLOR",
     "QUERY_COLOR",
     "UNKNOWN_COLOR",
+    "UNPAIRED_COLOR",
     "compose_retrieval_row",
     "pair_matrix",
+    "pair_partners",
     "plot_pair_matrix",
     "plot_reconstruction_topdown",
+    "save_localization_rows",
     "save_pair_rows",
     "save_retrieval_row",
     "save_retrieval_rows",
@@ -71,79 +85,118 @@ def _shorten(text: str, max_chars: int) -> str:
     return text if len(text) <= max_chars else "..." + text[-(max_chars - 3) :]
 
 
+def _frame_colors(
+    k: int,
+    positives: Sequence[bool | None] | None,
+    colors: Sequence[tuple[int, int, int] | None] | None,
+) -> list[tuple[int, int, int]]:
+    pos = [None] * k if positives is None else list(positives)
+    out = [UNKNOWN_COLOR if p is None else POSITIVE_COLOR if p else NEGATIVE_COLOR for p in pos]
+    for i, c in enumerate(colors or []):
+        out[i] = out[i] if c is None else tuple(c)
+    return out
+
+
+def _ink(color: tuple[int, int, int]) -> tuple[int, int, int]:
+    """The caption colour of a frame colour: light ones darkened to stay readable on white."""
+    light = 0.299 * color[0] + 0.587 * color[1] + 0.114 * color[2] > 140
+    return tuple(int(c * 0.6) for c in color) if light else color
+
+
 def compose_retrieval_row(
     query: np.ndarray,
     retrieved: Sequence[np.ndarray],
-    scores: Sequence[float] | None = None,
+    scores: Sequence[float | None] | None = None,
     positives: Sequence[bool | None] | None = None,
     *,
     query_label: str = "",
     labels: Sequence[str] | None = None,
     tile_height: int = 240,
     border: int | None = None,
+    ranks: Sequence[int | None] | None = None,
+    notes: Sequence[str] | None = None,
+    colors: Sequence[tuple[int, int, int] | None] | None = None,
+    title: str = "",
+    title_color: tuple[int, int, int] = (0, 0, 0),
 ) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
     """Draw one retrieval row into an array.
 
     Args:
         query: uint8 RGB ``[H, W, 3]``; retrieved: k such images, in rank order.
-        scores: k similarities (printed with 3 decimals) or None.
+        scores: k similarities (printed with 3 decimals; None entries print none) or None.
         positives: per retrieved image True (green frame), False (red) or
             None (grey: no ground truth); None means all unknown.
-        query_label / labels: names printed under the tiles (shortened).
+        query_label / labels: names printed under the tiles, wrapped to the
+            tile's width (at most 3 lines; a longer one keeps its file name's ends).
         tile_height: image height in pixels; border: frame width (default
             tile_height // 30, at least 4).
+        ranks: the rank printed for each retrieved image (``#r``; default its
+            position); a None entry prints ``partner`` (no rank claimed).
+        notes: a line per retrieved image under its rank, in its frame colour.
+        colors: frame colours that replace those of ``positives`` (None entries keep them).
+        title / title_color: a line (wrapped) above the row, and its colour.
     Returns:
         ``(canvas, boxes)``: uint8 RGB canvas, and for the query then each
         retrieved image the outer box ``(x0, y0, x1, y1)`` of its frame
-        (exclusive ends); the frame is the ``border``-wide band inside it.
+        (exclusive ends); the frame is the ``border``-wide band inside it. Each
+        tile's captions lie within the columns of its slot, at least as wide
+        as its box, so that no caption reaches a neighbour or the picture's edge.
     """
-    import cv2
+    from .plotting import caption_font, draw_texts, fit_name, text_width, wrap_text
 
     k = len(retrieved)
-    positives = [None] * k if positives is None else list(positives)
-    if len(positives) != k or (scores is not None and len(scores) != k):
-        raise ValueError("retrieved, scores and positives must have the same length")
+    for what, seq in (("positives", positives), ("scores", scores), ("ranks", ranks),
+                      ("notes", notes), ("colors", colors), ("labels", labels)):  # fmt: skip
+        if seq is not None and len(seq) != k:
+            raise ValueError(f"retrieved and {what} must have the same length ({k} != {len(seq)})")
     b = max(4, tile_height // 30) if border is None else border
     tiles = [_fit(query, tile_height)] + [_fit(im, tile_height) for im in retrieved]
-    colors = [QUERY_COLOR] + [
-        UNKNOWN_COLOR if p is None else POSITIVE_COLOR if p else NEGATIVE_COLOR for p in positives
-    ]
-    scale = max(0.35, tile_height / 480.0)
-    line_h = round(30 * scale)
-    caption_h = 2 * line_h + 8
-    width = _GAP + sum(t.shape[1] + 2 * b + _GAP for t in tiles)
-    height = _GAP + tile_height + 2 * b + caption_h + _GAP
+    frame = [QUERY_COLOR, *_frame_colors(k, positives, colors)]
+    size = max(10, round(tile_height / 13))
+    head_font, name_font = caption_font(size, bold=True), caption_font(max(9, round(0.85 * size)))
+    line_h = round(1.3 * size)
+    heads, captions = ["query"], []
+    for i in range(k):
+        rank = (i + 1) if ranks is None else ranks[i]
+        score = None if scores is None else scores[i]
+        head = "partner" if rank is None else f"#{rank}"
+        heads.append(head + ("" if score is None else f"  {float(score):.3f}"))
+    least = max(text_width(h, head_font) for h in heads) + 4  # every slot fits any rank line
+    slots = [max(t.shape[1] + 2 * b, least) for t in tiles]
+    for i, slot in enumerate(slots):
+        note = "" if i == 0 or notes is None else notes[i - 1]
+        name = query_label if i == 0 else ("" if labels is None else labels[i - 1])
+        ink = _ink(frame[i])
+        lines = [(heads[i], head_font, ink)]
+        lines += [
+            (t, name_font, ink) for t in (wrap_text(note, name_font, slot - 4) if note else [])
+        ]
+        lines += [
+            (t, name_font, (0, 0, 0)) for t in (fit_name(name, name_font, slot - 4) if name else [])
+        ]
+        captions.append(lines)
+    width = _GAP + sum(s + _GAP for s in slots)
+    title_lines = wrap_text(title, head_font, width - 2 * _GAP) if title else []
+    title_h = len(title_lines) * line_h + (_GAP // 2 if title_lines else 0)
+    caption_h = max(2, *(len(c) for c in captions)) * line_h + 8  # rank and name at least
+    top = _GAP + title_h
+    height = top + tile_height + 2 * b + caption_h + _GAP
     canvas = np.full((height, width, 3), _BACKGROUND, np.uint8)
+    texts = [
+        (_GAP, _GAP + j * line_h, t, head_font, title_color) for j, t in enumerate(title_lines)
+    ]
     boxes: list[tuple[int, int, int, int]] = []
     x = _GAP
-    for i, (tile, color) in enumerate(zip(tiles, colors, strict=True)):
+    for tile, color, slot, lines in zip(tiles, frame, slots, captions, strict=True):
         tw = tile.shape[1]
-        box = (x, _GAP, x + tw + 2 * b, _GAP + tile_height + 2 * b)
+        x0 = x + (slot - tw - 2 * b) // 2  # the frame centred in its slot
+        box = (x0, top, x0 + tw + 2 * b, top + tile_height + 2 * b)
         canvas[box[1] : box[3], box[0] : box[2]] = color
         canvas[box[1] + b : box[3] - b, box[0] + b : box[2] - b] = tile
         boxes.append(box)
-        if i == 0:
-            first, second = "query", query_label
-        else:
-            first = f"#{i}" + ("" if scores is None else f"  {float(scores[i - 1]):.3f}")
-            second = "" if labels is None else labels[i - 1]
-        max_chars = max(6, int((tw + 2 * b) / (18 * scale)))
-        for j, text in enumerate((first, _shorten(second, max_chars))):
-            if not text:
-                continue
-            org = (x + 2, box[3] + (j + 1) * line_h)
-            cv2.putText(
-                canvas,
-                text,
-                org,
-                cv2.FONT_HERSHEY_SIMPLEX,
-                0.8 * scale if j else scale,
-                (0, 0, 0) if j else color,
-                max(1, round(2 * scale)) if j == 0 else 1,
-                cv2.LINE_AA,
-            )
-        x = box[2] + _GAP
-    return canvas, boxes
+        texts += [(x + 2, box[3] + 4 + j * line_h, t, f, c) for j, (t, f, c) in enumerate(lines)]
+        x += slot + _GAP
+    return draw_texts(canvas, texts), boxes
 
 
 def save_png(image: np.ndarray, path: str | Path) -> Path:
@@ -166,12 +219,17 @@ def save_retrieval_row(
     query_image: str | Path,
     retrieved_images: Sequence[str | Path],
     path: str | Path,
-    scores: Sequence[float] | None = None,
+    scores: Sequence[float | None] | None = None,
     positives: Sequence[bool | None] | None = None,
     *,
     query_label: str | None = None,
     labels: Sequence[str] | None = None,
     tile_height: int = 240,
+    ranks: Sequence[int | None] | None = None,
+    notes: Sequence[str] | None = None,
+    colors: Sequence[tuple[int, int, int] | None] | None = None,
+    title: str = "",
+    title_color: tuple[int, int, int] = (0, 0, 0),
 ) -> Path:
     """Read the images and write one retrieval row as PNG (see :func:`compose_retrieval_row`)."""
     from .io.images import read_image
@@ -184,14 +242,30 @@ def save_retrieval_row(
         query_label=Path(query_image).name if query_label is None else query_label,
         labels=[Path(p).name for p in retrieved_images] if labels is None else labels,
         tile_height=tile_height,
+        ranks=ranks,
+        notes=notes,
+        colors=colors,
+        title=title,
+        title_color=title_color,
     )
     return save_png(canvas, path)
 
 
+_UNSAFE = re.compile(r'[\s\x00-\x1f\x7f/\\:*?"<>|]+')  # separators, controls, Windows' reserved
+_MAX_NAME_BYTES = 200  # under the 255 bytes a file name may take, in UTF-8
+
+
 def picture_name(index: int, name: str) -> str:
-    """File name of one query's picture: ``0007_sub_dir_img.png``."""
-    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name.rsplit(".", 1)[0]).strip("_")
-    return f"{index:04d}_{stem[-80:]}.png"
+    """File name of one query's picture: ``0007_sub_dir_img.png``, ``0008_写真.png``.
+
+    Path separators, white space, control characters and the characters Windows
+    refuses (``:*?"<>|``) become ``_``; every other character (letters of any
+    script included) is kept. A long stem keeps its end, within 200 bytes.
+    """
+    stem = _UNSAFE.sub("_", name.rsplit(".", 1)[0]).strip("_")[-80:]
+    while len(stem.encode()) > _MAX_NAME_BYTES:
+        stem = stem[1:]
+    return f"{index:04d}_{stem}.png"
 
 
 def save_retrieval_rows(

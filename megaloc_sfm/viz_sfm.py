@@ -1,4 +1,5 @@
-"""A top-down picture of a reconstruction: 3D points and camera positions (PNG).
+"""A top-down picture of a reconstruction: 3D points and camera positions (PNG); and
+the rows of megaloc-localize's log (:func:`save_localization_rows`).
 
 The view plane is chosen from the cameras: "up" is the mean of the cameras'
 up vectors (most photos are taken upright), or, when the cameras disagree,
@@ -9,12 +10,14 @@ street walk reads left to right.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .errors import UserError
 from .plotting import pyplot, save_figure
 
 logger = logging.getLogger(__name__)
@@ -197,3 +200,119 @@ def plot_reconstruction_topdown(
         return save_figure(fig, path, dpi)
     finally:
         plt.close(fig)
+
+
+class LocalizationPicturesError(UserError, ValueError):
+    """A localization log that cannot be read, or images it names that are not found."""
+
+
+LOCALIZED_COLOR: tuple[int, int, int] = (0, 140, 0)
+NOT_LOCALIZED_COLOR: tuple[int, int, int] = (200, 0, 0)
+
+
+def read_localization_log(path: str | Path) -> dict[str, dict[str, Any]]:
+    """The per-query entries of megaloc-localize's ``<output stem>_log.json``."""
+    path = Path(path)
+    hint = "give the <output stem>_log.json it wrote beside its poses"
+    try:
+        data = json.loads(path.read_text())
+    except OSError as err:
+        raise LocalizationPicturesError(f"cannot read the log {path}: {err}; {hint}") from err
+    except (UnicodeDecodeError, ValueError) as err:
+        raise LocalizationPicturesError(
+            f"{path} is not a megaloc-localize log (not JSON: {err}); {hint}"
+        ) from err
+    queries = data.get("queries") if isinstance(data, dict) else None
+    if not isinstance(queries, dict) or not all(
+        isinstance(e, dict) and isinstance(e.get("retrieved"), list) for e in queries.values()
+    ):
+        raise LocalizationPicturesError(
+            f"{path} is not a megaloc-localize log (no 'queries' with each query's "
+            f"'retrieved' names); {hint}"
+        )
+    return queries
+
+
+def _localization_title(name: str, entry: dict[str, Any]) -> str:
+    matches = entry.get("matches_2d3d")
+    how = f"{entry.get('inliers', 0)} inliers" + (
+        "" if matches is None else f" of {matches} 2D-3D matches"
+    )
+    if entry.get("success"):
+        head = f"{name}: localized, {how}"
+    else:
+        head = f"{name}: NOT localized ({entry.get('reason', how)})"
+        if entry.get("fallback"):
+            head += ", given its top-1 image's pose (fallback top1)"
+    source = entry.get("intrinsics")
+    return head + ("" if source is None else f"; intrinsics from {source}")
+
+
+def save_localization_rows(
+    log: str | Path | dict[str, dict[str, Any]],
+    query_dir: str | Path,
+    reference_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    num_queries: int = 8,
+    k: int = 5,
+    tile_height: int = 200,
+    failed_only: bool = False,
+) -> list[Path]:
+    """One row per query of a megaloc-localize log: ``out_dir/NNNN_<query>.png``.
+
+    Each row shows the query (read from ``query_dir``) and its first ``k`` retrieved
+    reference images (from ``reference_dir``) with rank, score and the 2D-3D matches
+    that image gave; the title says whether the query was localized (green) or not
+    (red, with the reason and a fallback pose), with its inliers. Queries are sampled
+    evenly in name order, ``num_queries`` of them (``<= 0``: all), among the failed
+    ones only with ``failed_only``. ``NNNN`` is the query's index in the log, sorted.
+
+    Returns:
+        the written paths, in query name order.
+    """
+    from .viz import picture_name, save_retrieval_row
+
+    if k < 1:
+        raise ValueError(f"k must be at least 1 (retrieved images per row), got {k}")
+    entries = read_localization_log(log) if isinstance(log, str | Path) else log
+    names = sorted(entries)
+    chosen = [i for i, n in enumerate(names) if not (failed_only and entries[n].get("success"))]
+    if num_queries > 0 and len(chosen) > num_queries:
+        pick = np.linspace(0, len(chosen) - 1, num_queries).round().astype(int)
+        chosen = [chosen[i] for i in sorted(set(pick.tolist()))]
+    query_dir, reference_dir = Path(query_dir), Path(reference_dir)
+    for i in chosen:  # every image first: nothing is drawn for a wrong folder
+        entry = entries[names[i]]
+        for folder, name in [(query_dir, names[i])] + [
+            (reference_dir, r) for r in entry["retrieved"][:k]
+        ]:
+            if not (folder / name).is_file():
+                what = "query" if folder is query_dir else "reference image"
+                raise LocalizationPicturesError(
+                    f"{what} not found: {folder / name}; give the folder the log's "
+                    f"{'queries' if what == 'query' else 'retrieved names'} are relative to"
+                )
+    written: list[Path] = []
+    for i in chosen:
+        q, entry = names[i], entries[names[i]]
+        retrieved = entry["retrieved"][:k]
+        per_image = entry.get("matches_per_image") or {}
+        scores = entry.get("scores")
+        written.append(
+            save_retrieval_row(
+                query_dir / q,
+                [reference_dir / r for r in retrieved],
+                Path(out_dir) / picture_name(i, q),
+                None if scores is None else [float(s) for s in scores[: len(retrieved)]],
+                query_label=q,
+                labels=retrieved,
+                tile_height=tile_height,
+                notes=[
+                    f"{per_image[r]} 2D-3D matches" if r in per_image else "" for r in retrieved
+                ],
+                title=_localization_title(q, entry),
+                title_color=LOCALIZED_COLOR if entry.get("success") else NOT_LOCALIZED_COLOR,
+            )
+        )
+    return written

@@ -294,14 +294,26 @@ def test_one_folder_as_queries_and_database_never_retrieves_itself(
     for q, rank, d, score, flag in rows:
         others = set(gt.positives[own[q]].tolist()) - {own[q]}
         is_pos = own[d] in others
-        # "-" only for a query whose sole positive would have been itself
-        assert flag == ("-" if not others else "1" if is_pos else "0"), (q, d)
+        # 1/0 with ground truth, also for a query whose sole positive would have been itself
+        # (it has none left: a miss, framed red in the pictures), never "-"
+        assert flag == ("1" if is_pos else "0"), (q, d)
         hits += rank == "1" and is_pos
         # best first: a query's scores never increase down its ranking
         assert float(score) <= last.get(q, np.inf), (q, rank)
         last[q] = float(score)
     assert res["recall"]["1"] == pytest.approx(100.0 * hits / 29, abs=1e-3)
     assert res["recall"]["1"] < 100.0
+    # within 3 m some photos have no positive: their rows say 0 (a miss), not "-" (no truth)
+    near = {**conf, "positive_dist": 3.0}
+    res3 = evaluate(near, lund, lund, cache_dir=tmp_path / "cache", model=fill_rule_model,
+                    predictions_dir=tmp_path / "pred3")  # fmt: skip
+    without = set(res3["queries_without_positive"])
+    assert without and res3["ground_truth"] == "exif-gps"
+    rows3 = [
+        r.split("\t") for r in (tmp_path / "pred3" / "predictions.tsv").read_text().split("\n")
+    ]
+    flags = [r[4] for r in rows3[1:] if len(r) == 5 and r[0] in without]
+    assert flags and set(flags) == {"0"}
     # a complete predictions folder is not replaced without --overwrite ...
     again = {"cache_dir": tmp_path / "cache", "model": fill_rule_model, "predictions_dir": preds}
     with pytest.raises(EvaluationError, match="already exists; pass --overwrite"):

@@ -13,6 +13,7 @@ from conftest import unit, write_h5
 from megaloc_sfm.extract_plan import pending
 from megaloc_sfm.io.h5 import (
     FINGERPRINT_KEYS,
+    DescriptorFileError,
     list_names,
     read_descriptors,
     read_fingerprints,
@@ -58,16 +59,20 @@ def test_list_names_is_sorted_not_in_hdf5_walk_order(tmp_path: Path) -> None:
     assert read_descriptors(path)[0] == ["a-b.jpg", "a.jpg", "a/x.jpg"]
 
 
-def test_a_name_in_several_files_is_read_from_the_first(tmp_path: Path) -> None:
-    """As megaloc-pairs reads --descriptors / --db-descriptors lists (e.g. shards)."""
+def test_a_name_in_several_files_is_one_image_if_its_copies_agree(tmp_path: Path) -> None:
+    """As megaloc-pairs reads --descriptors / --db-descriptors lists (e.g. shards, or shards
+    and their merged file): equal copies are one image, differing ones are refused."""
     x = unit(4, 8, seed=1)
     one = write_h5(tmp_path / "one.h5", {"same.jpg": x[0], "only1.jpg": x[1]})
-    two = write_h5(tmp_path / "two.h5", {"same.jpg": x[2], "only2.jpg": x[3]})
+    two = write_h5(tmp_path / "two.h5", {"same.jpg": x[0] + 1e-6, "only2.jpg": x[3]})
     names, got = read_descriptors([one, two])
     assert names == ["only1.jpg", "only2.jpg", "same.jpg"]
-    np.testing.assert_array_equal(got, x[[1, 3, 0]])
-    names, got = read_descriptors([two, one], ["same.jpg", "only1.jpg"])
-    np.testing.assert_array_equal(got, x[[2, 1]])
+    np.testing.assert_array_equal(got, x[[1, 3, 0]])  # the first file's copy
+    half = write_h5(tmp_path / "half.h5", {"same.jpg": x[0]}, half=True)
+    assert read_descriptors([half, one], ["same.jpg", "only1.jpg"])[0] == ["same.jpg", "only1.jpg"]
+    other = write_h5(tmp_path / "other.h5", {"same.jpg": x[2]})
+    with pytest.raises(DescriptorFileError, match=r"'same\.jpg' is in .*one\.h5 and .*other"):
+        read_descriptors([one, other])
 
 
 def test_replacing_an_entry_without_a_fingerprint_drops_the_old_one(tmp_path: Path) -> None:

@@ -42,12 +42,13 @@ def test_retrieval_row_frames_and_size(tmp_path: Path, data_dir: Path) -> None:
         paths[0], paths[1:], tmp_path / "row.png", scores, positives, tile_height=150
     )
     back = _png(out)
+    names = {"query_label": paths[0].name, "labels": [p.name for p in paths[1:]]}
     canvas, boxes_default = viz.compose_retrieval_row(
-        images[0], images[1:], scores, positives, tile_height=150
+        images[0], images[1:], scores, positives, tile_height=150, **names
     )
     assert back.shape == canvas.shape  # the saved picture is the composed array (border 5)
     _, boxes = viz.compose_retrieval_row(
-        images[0], images[1:], scores, positives, tile_height=150, border=6
+        images[0], images[1:], scores, positives, tile_height=150, border=6, **names
     )
     assert [b[3] - b[1] for b in boxes] == [150 + 12] * 5
     expected = [
@@ -100,7 +101,12 @@ def test_save_retrieval_rows_selects_queries(tmp_path: Path, data_dir: Path) -> 
     assert img0.shape[0] == img2.shape[0] and img0.shape[1] < img2.shape[1]
     # query 0: rank 1 (db 1) is not a positive, rank 2 (db 2) is
     _, boxes = viz.compose_retrieval_row(
-        read_image(root / names[0]), [read_image(root / names[i]) for i in (1, 2)], tile_height=80
+        read_image(root / names[0]),
+        [read_image(root / names[i]) for i in (1, 2)],
+        [0.9, 0.8],
+        query_label=names[0],
+        labels=[names[1], names[2]],
+        tile_height=80,
     )
     b = max(4, 80 // 30)
     assert np.all(_frame_pixels(img0, boxes[1], b) == viz.NEGATIVE_COLOR)
@@ -164,7 +170,8 @@ def test_visualize_pairs(tmp_path: Path, data_dir: Path) -> None:
     assert out[-1].name == "pair_matrix.png" and len(out) == 4
     for p in out[:-1]:
         img = _png(p)
-        assert img.shape[0] == 60 + 2 * 4 + 2 * 12 + 2 * round(30 * 0.35) + 8
+        # a title line, the tiles, two caption lines at least (rank, name)
+        assert img.shape[0] >= 12 + 60 + 2 * 4 + 2 * 13 + 8 + 12
         # no ground truth in a pairs file: grey frames
         assert (np.all(img == viz.UNKNOWN_COLOR, axis=-1)).sum() > 2 * 60 * 4
 
@@ -227,7 +234,7 @@ def test_viz_cli_every_option_has_help() -> None:
 
     parser = build_parser()
     subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    assert set(subs.choices) == {"rows", "matrix", "reconstruction"}
+    assert set(subs.choices) == {"rows", "matrix", "reconstruction", "localize"}
     assert subs.help
     for what, sub in subs.choices.items():
         for action in sub._actions:
@@ -297,12 +304,12 @@ def test_viz_cli_rows_and_matrix(tmp_path: Path, data_dir: Path, capsys) -> None
         )
         == 0
     )
-    # rows draws rows only (the matrix is `megaloc-viz matrix`), straight into --output
+    # rows draws rows only (the matrix is `megaloc-viz matrix`), straight into --output;
+    # mapping pairs: every image is a query, with its partners from both columns
     assert sorted(p.name for p in both.glob("*.png")) == [
-        viz.picture_name(0, names[0]),
-        viz.picture_name(1, names[1]),
+        viz.picture_name(i, names[i]) for i in range(3)
     ]
-    assert f"wrote 2 picture(s) to {both}" in capsys.readouterr().out
+    assert f"wrote 3 picture(s) to {both}" in capsys.readouterr().out
     assert _png(tmp_path / "m.png").shape == (840, 840, 3)
     assert main(["rows", "--images", str(root), "--output", str(tmp_path / "x")]) == 1
     # k < 1 would draw query-only rows; nothing is written

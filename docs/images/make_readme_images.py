@@ -1,6 +1,7 @@
 """Make the README pictures of docs/images/ from the bundled photos.
 
     python docs/images/make_readme_images.py --weights CHECKPOINT [--model COLMAP_MODEL]
+        [--skip-retrieval] [--skip-reconstruction]
 
 Without --weights it writes the deterministic fill-rule weights (untrained:
 the retrieval pictures then show an untrained model's rankings, which is what
@@ -59,6 +60,7 @@ def retrieval_and_pairs(weights: Path, tmp: Path, tag: str) -> None:
         conf, db_dir, q_dir, cache_dir=tmp / "cache", weights=weights, predictions_dir=tmp / "pred"
     )
     print(format_recall_table(result))
+    # the first 3 of the 7 queries (every fourth photo from 03.jpg) against the other 22
     rows = sorted((tmp / "pred").glob("*.png"))
     _stack(rows, OUT / f"retrieval_rows_lund_{tag}.png")
     # pairs among all 29 photos: top-5 by descriptor similarity, as megaloc-pairs does
@@ -72,6 +74,7 @@ def retrieval_and_pairs(weights: Path, tmp: Path, tag: str) -> None:
         tmp / "pairs.txt",
         OUT / f"pair_matrix_lund_{tag}.png",
         title=f"lund: top-5 pairs of 29 photos ({tag})",
+        names=all_names,
     )
 
 
@@ -108,6 +111,11 @@ def main() -> None:
     )
     p.add_argument("--model", type=Path, default=None)
     p.add_argument("--skip-retrieval", action="store_true")
+    p.add_argument(
+        "--skip-reconstruction",
+        action="store_true",
+        help="leave the top-down view as it is (a new SIFT reconstruction may differ)",
+    )
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(name)s %(message)s")
     with tempfile.TemporaryDirectory() as td:
@@ -122,6 +130,8 @@ def main() -> None:
                 weights = write_fill_rule_checkpoint(tmp / "fill_rule.safetensors")
                 tag = "untrained_fill_rule_weights"
             retrieval_and_pairs(weights, tmp, tag)
+        if args.skip_reconstruction:
+            return
         import pycolmap
 
         from megaloc_sfm.viz import plot_reconstruction_topdown

@@ -1,4 +1,5 @@
-"""megaloc-viz: pictures of retrieval results, pair graphs and reconstructions (PNG)."""
+"""megaloc-viz: pictures of retrieval results, pair graphs, reconstructions and
+megaloc-localize's retrievals (PNG)."""
 
 from __future__ import annotations
 
@@ -24,8 +25,8 @@ def _path(option: str, what: str):
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="megaloc-viz",
-        description="Draw retrieval rows (query + top-k), the pair matrix of a pairs file, or a "
-        "top-down view of a reconstruction.",
+        description="Draw retrieval rows (query + top-k), the pair matrix of a pairs file, a "
+        "top-down view of a reconstruction, or megaloc-localize's retrievals.",
     )
     sub = p.add_subparsers(dest="what", required=True, metavar="WHAT", help="what to draw")
 
@@ -44,7 +45,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--pairs",
         type=_path("--pairs", "a pairs file"),
         default=None,
-        help="pairs file: show each query's partners (ranked by --descriptors when given)",
+        help="pairs file: show each query's partners, from both columns of mapping pairs "
+        "(ranked by --descriptors when given: their true ranks among all images)",
+    )
+    rows.add_argument(
+        "--query-images",
+        type=_path("--query-images", "a folder"),
+        default=None,
+        help="with --pairs: the folder of the queries (the first names) when they are not in "
+        "--images, as for megaloc-localize; partners are read from --images",
+    )
+    rows.add_argument(
+        "--num",
+        type=int,
+        default=None,
+        help="with --pairs and --descriptors: partners per query the pairs were made with "
+        "(megaloc-pairs --num); partners outside a query's top NUM are framed orange as not "
+        "retrieved (default --k)",
     )
     rows.add_argument(
         "--output",
@@ -75,6 +92,71 @@ def build_parser() -> argparse.ArgumentParser:
     mat.add_argument(
         "--output", required=True, type=_path("--output", "a PNG file"), help="PNG file to write"
     )
+    mat.add_argument(
+        "--images",
+        type=_path("--images", "a folder"),
+        default=None,
+        help="folder of every image (mapping pairs) or of the database images: those in no "
+        "pair are shown and counted too (default: only the images in the pairs)",
+    )
+    mat.add_argument(
+        "--query-images",
+        type=_path("--query-images", "a folder"),
+        default=None,
+        help="folder of every query image (query -> database pairs)",
+    )
+    mat.add_argument(
+        "--descriptors",
+        type=_path("--descriptors", "descriptor files (.h5)"),
+        nargs="+",
+        default=None,
+        help="descriptor file(s) naming every image / database image, instead of --images",
+    )
+
+    loc = sub.add_parser("localize", help="megaloc-localize's retrievals, one PNG per query")
+    loc.add_argument(
+        "--log",
+        required=True,
+        type=_path("--log", "a file"),
+        help="the log megaloc-localize wrote beside its poses (<output stem>_log.json)",
+    )
+    loc.add_argument(
+        "--queries",
+        required=True,
+        type=_path("--queries", "a path"),
+        help="megaloc-localize's --queries: a query folder, one image, or an hloc query list",
+    )
+    loc.add_argument(
+        "--query-images",
+        type=_path("--query-images", "a folder"),
+        default=None,
+        help="megaloc-localize's --query-images: the folder a query list's names are in",
+    )
+    loc.add_argument(
+        "--reference-images",
+        required=True,
+        type=_path("--reference-images", "a folder"),
+        help="the reference model's image folder (megaloc-localize's --reference-images)",
+    )
+    loc.add_argument(
+        "--output",
+        required=True,
+        type=_path("--output", "a folder"),
+        help="output folder (one PNG per query)",
+    )
+    loc.add_argument(
+        "--num-queries", type=int, default=8, help="queries drawn, evenly sampled (default 8)"
+    )
+    loc.add_argument("--k", type=int, default=5, help="retrieved images per row (default 5)")
+    loc.add_argument(
+        "--tile-height",
+        type=int,
+        default=200,
+        help=f"image height in pixels, 16 to {MAX_TILE_HEIGHT} (default 200)",
+    )
+    loc.add_argument(
+        "--failed", action="store_true", help="draw only the queries that were not localized"
+    )
 
     rec = sub.add_parser("reconstruction", help="top-down plot of a COLMAP model")
     rec.add_argument(
@@ -84,27 +166,95 @@ def build_parser() -> argparse.ArgumentParser:
         "--output", required=True, type=_path("--output", "a PNG file"), help="PNG file to write"
     )
 
-    for s in (rows, mat, rec):
+    for s in (rows, mat, rec, loc):
         s.add_argument("--overwrite", action="store_true", help="replace existing outputs")
         add_common_args(s, weights=False)
     return p
 
 
-def _free(args: argparse.Namespace) -> None:
-    """Refuse an existing output unless ``--overwrite``; check a rows folder against the photos.
+def _sources(args: argparse.Namespace) -> list[Path]:
+    """The image folders a picture folder must not be, nor lie in."""
+    if args.what == "localize":
+        return [args.query_dir, args.reference_images]
+    return [args.images, *([args.query_images] if args.query_images else [])]
 
-    A rows ``--output`` is a folder of pictures (never the ``--images`` folder or inside it),
-    the others one PNG file.
+
+def _free(args: argparse.Namespace) -> None:
+    """Refuse an existing output unless ``--overwrite``; check a picture folder against the
+    photos.
+
+    The ``--output`` of rows and localize is a folder of pictures (never an image folder
+    read, or inside it), the others one PNG file.
     """
     from ..io.pictures import check_picture_folder
 
-    path, folder = args.output, args.what == "rows"
+    path, folder = args.output, args.what in ("rows", "localize")
     if folder:
-        check_picture_folder(path, [args.images], "--output")
+        check_picture_folder(path, _sources(args), "--output")
     elif path.is_dir():
         raise VizError(f"--output must be a PNG file path, not a folder: {path}")
     if path.exists() and not args.overwrite and (path.is_file() or any(path.iterdir())):
         raise VizError(f"{path} already exists; pass --overwrite to replace it")
+
+
+def _folder(option: str, path: Path) -> None:
+    if not path.is_dir():
+        what = "is not a folder" if path.exists() else "not found"
+        raise VizError(f"{option} {path}: {what}; give the folder of the images")
+
+
+def _check_sizes(args: argparse.Namespace) -> None:
+    checks = [("--k", args.k, 1), ("--num-queries", args.num_queries, 1)]
+    checks += [("--tile-height", args.tile_height, 16)]
+    if getattr(args, "num", None) is not None:
+        checks.append(("--num", args.num, 1))
+    for option, value, low in checks:
+        if value < low:
+            raise VizError(f"{option} must be at least {low}, got {value}")
+    if args.tile_height > MAX_TILE_HEIGHT:
+        raise VizError(
+            f"--tile-height must be at most {MAX_TILE_HEIGHT} pixels, got {args.tile_height}"
+        )
+
+
+def _matrix_names(args: argparse.Namespace) -> dict:
+    """``names`` / ``query_names`` for the matrix from --images/--descriptors/--query-images,
+    checked against the pairs (a name of the pairs missing there is refused)."""
+    from ..io.h5 import list_names
+    from ..io.images import list_images
+    from ..io.pairs import read_pairs
+
+    if args.images is not None and args.descriptors is not None:
+        raise VizError("give --images or --descriptors for the matrix's names, not both")
+    pairs = read_pairs(args.pairs)
+    firsts, seconds = {a for a, _ in pairs}, {b for _, b in pairs}
+    directed = args.query_images is not None or not (firsts & seconds)
+    out: dict = {}
+    if args.query_images is not None:
+        _folder("--query-images", args.query_images)
+        out["query_names"] = list_images(args.query_images)
+        _check_listed(firsts, out["query_names"], f"--query-images {args.query_images}")
+    if args.images is not None or args.descriptors is not None:
+        if args.images is not None:
+            _folder("--images", args.images)
+            names, where = list_images(args.images), f"--images {args.images}"
+        else:
+            names = sorted({n for f in args.descriptors for n in list_names(f)})
+            where = "--descriptors " + " ".join(map(str, args.descriptors))
+        if directed:  # the database: those of the folder that are not queries
+            names = sorted(set(names) - set(out.get("query_names", firsts)))
+        _check_listed(seconds if directed else firsts | seconds, names, where)
+        out["names"] = names
+    return out
+
+
+def _check_listed(needed: set[str], names: list[str], where: str) -> None:
+    missing = sorted(needed - set(names))
+    if missing:
+        raise VizError(
+            f"{len(missing)} image(s) of the pairs are not in {where}, e.g. {missing[0]}; give "
+            "the folder (or descriptors) the pairs were made from"
+        )
 
 
 def _rows_from_descriptors(args: argparse.Namespace) -> list[Path]:
@@ -147,47 +297,67 @@ def _rows_from_descriptors(args: argparse.Namespace) -> list[Path]:
     )
 
 
+def _rows(args: argparse.Namespace) -> list[Path]:
+    from .. import viz
+
+    if args.pairs is None and args.descriptors is None:
+        raise VizError("megaloc-viz rows needs --descriptors and/or --pairs")
+    if args.pairs is None and (args.query_images is not None or args.num is not None):
+        raise VizError("--query-images and --num go with --pairs")
+    if args.pairs is None:
+        return _rows_from_descriptors(args)
+    return viz.save_pair_rows(
+        args.pairs,
+        args.images,
+        args.output,
+        descriptors=args.descriptors,
+        num_queries=args.num_queries,
+        k=args.k,
+        tile_height=args.tile_height,
+        query_dir=args.query_images,
+        num=args.num,
+    )
+
+
 def _body(args: argparse.Namespace) -> int:
     from .. import viz
 
-    if args.what == "rows":
-        for option, value, low in (
-            ("--k", args.k, 1),
-            ("--num-queries", args.num_queries, 1),
-            ("--tile-height", args.tile_height, 16),
-        ):
-            if value < low:
-                raise VizError(f"{option} must be at least {low}, got {value}")
-        if args.tile_height > MAX_TILE_HEIGHT:
-            raise VizError(
-                f"--tile-height must be at most {MAX_TILE_HEIGHT} pixels, got {args.tile_height}"
-            )
-    if args.what == "rows" and args.pairs is None and args.descriptors is None:
-        raise VizError("megaloc-viz rows needs --descriptors and/or --pairs")
-    if args.what == "rows" and not args.images.is_dir():  # before the output folder is made
-        what = "is not a folder" if args.images.exists() else "not found"
-        raise VizError(f"--images {args.images}: {what}; give the folder of the images")
+    if args.what in ("rows", "localize"):
+        _check_sizes(args)
+    if args.what == "rows":  # the folders before the output folder is made
+        _folder("--images", args.images)
+        if args.query_images is not None:
+            _folder("--query-images", args.query_images)
+    if args.what == "localize":
+        from ..colmap.queries import find_queries
+        from ..viz_sfm import read_localization_log
+
+        _folder("--reference-images", args.reference_images)
+        entries = read_localization_log(args.log)
+        args.query_dir = find_queries(args.queries, args.query_images)[0]
+    names = _matrix_names(args) if args.what == "matrix" else {}
     _free(args)
-    if args.what == "rows":
+    if args.what in ("rows", "localize"):
         from ..io.pictures import clear_pictures, record_pictures
 
         clear_pictures(args.output)  # only the pictures an earlier run recorded
-        if args.pairs is not None:
-            written = viz.save_pair_rows(
-                args.pairs,
-                args.images,
+        if args.what == "rows":
+            written = _rows(args)
+        else:
+            written = viz.save_localization_rows(
+                entries,
+                args.query_dir,
+                args.reference_images,
                 args.output,
-                descriptors=args.descriptors,
                 num_queries=args.num_queries,
                 k=args.k,
                 tile_height=args.tile_height,
+                failed_only=args.failed,
             )
-        else:
-            written = _rows_from_descriptors(args)
         record_pictures(args.output, written)
         print(f"wrote {len(written)} picture(s) to {args.output}")
     elif args.what == "matrix":
-        print(f"wrote {viz.plot_pair_matrix(args.pairs, args.output)}")
+        print(f"wrote {viz.plot_pair_matrix(args.pairs, args.output, **names)}")
     else:
         if not args.model.is_dir():
             raise VizError(f"reconstruction folder not found: {args.model}")

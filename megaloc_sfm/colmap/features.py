@@ -173,7 +173,8 @@ def extract_database(
         shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
         raise FeatureError(
             f"pycolmap could not read {len(missing)} image(s) in {image_dir}: {shown} "
-            f"(see the pycolmap log in {database.parent})"
+            f"(see the pycolmap log in {database.parent}); convert them to JPEG or PNG, or "
+            "leave them out with --image-list"
         )
     empty = [n for n, k in got.items() if k == 0]
     if empty:
@@ -185,13 +186,10 @@ def check_shared_sizes(image_dir: Path, names: Sequence[str], mode: str) -> None
     """Shared cameras (``single``, ``per_folder``) need images of one size per camera."""
     if mode not in ("single", "per_folder"):
         return
-    from PIL import Image
-
     sizes: dict[str, dict[tuple[int, int], str]] = {}
     for n in names:
         group = "" if mode == "single" else n.rsplit("/", 1)[0] if "/" in n else "."
-        with Image.open(image_dir / n) as im:
-            sizes.setdefault(group, {}).setdefault(im.size, n)
+        sizes.setdefault(group, {}).setdefault(image_size(image_dir / n), n)
     for group, found in sizes.items():
         if len(found) > 1:
             shown = ", ".join(f"{w}x{h} ({n})" for (w, h), n in list(found.items())[:3])
@@ -200,6 +198,82 @@ def check_shared_sizes(image_dir: Path, names: Sequence[str], mode: str) -> None
                 f"camera_mode {mode} shares one camera, but {where} have {len(found)} sizes: "
                 f"{shown}; use --camera-mode per_image or auto"
             )
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """``(width, height)`` of ``path`` from its header, whatever its size (Pillow's
+    decompression-bomb limit is lifted: nothing is decoded); FeatureError naming the file
+    when it is no image Pillow knows."""
+    from PIL import UnidentifiedImageError
+
+    from ..io.images import open_header
+
+    try:
+        with open_header(path) as im:
+            return im.size
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
+        raise FeatureError(
+            f"cannot read the size of image {path} ({err}); replace it with a JPEG or PNG, "
+            "or leave it out with --image-list"
+        ) from None
+
+
+# what pycolmap.Bitmap.read decodes, by file extension (probed once per process)
+_DECODES: dict[str, bool] = {}
+
+
+def pycolmap_decodes(suffix: str, sample: Path | None = None) -> bool:
+    """Whether pycolmap reads images of the extension ``suffix`` (``.webp``).
+
+    A tiny image of that format, written by Pillow, is read back with
+    pycolmap.Bitmap.read, so that the answer follows the pycolmap installed (4.2.1
+    reads no WebP); the answer is kept for the process. Where Pillow cannot write the
+    format, the file ``sample`` is read instead (True without one).
+    """
+    import tempfile
+
+    from PIL import Image
+
+    key = suffix.lower()
+    if key in _DECODES:
+        return _DECODES[key]
+    with tempfile.TemporaryDirectory(prefix="megaloc-probe-") as tmp:
+        probe = Path(tmp) / f"probe{key}"
+        try:
+            Image.new("RGB", (16, 16), (90, 120, 150)).save(probe)
+        except (KeyError, ValueError, OSError):  # no writer for it: a file of the user's
+            return sample is None or _bitmap_reads(sample)
+        _DECODES[key] = _bitmap_reads(probe)
+    logger.debug("pycolmap %s %s images", "reads" if _DECODES[key] else "cannot read", key)
+    return _DECODES[key]
+
+
+def _bitmap_reads(path: Path) -> bool:
+    bitmap = pycolmap.Bitmap.read(str(path), False)
+    return bitmap is not None and not bitmap.is_empty
+
+
+def check_decodable(image_dir: Path, names: Sequence[str], option: str = "--images") -> None:
+    """Refuse, before any work, images of a format pycolmap cannot read (FeatureError naming
+    them, by format)."""
+    by_suffix: dict[str, list[str]] = {}
+    for n in names:
+        by_suffix.setdefault(Path(n).suffix.lower(), []).append(n)
+    bad = {
+        s: found for s, found in by_suffix.items() if not pycolmap_decodes(s, image_dir / found[0])
+    }
+    if not bad:
+        return
+    count = sum(len(found) for found in bad.values())
+    listed = [n for found in bad.values() for n in found]
+    shown = ", ".join(listed[:5]) + (f" and {count - 5} more" if count > 5 else "")
+    raise FeatureError(
+        f"pycolmap {pycolmap.__version__} cannot read {'/'.join(sorted(bad))} images, and "
+        f"{count} of the images in {image_dir} ({option}) are: {shown}. Convert them to JPEG "
+        f"or PNG (e.g. magick mogrify -format jpg *{min(bad)}), or leave them out with "
+        "--image-list (megaloc-extract and megaloc-pairs read them: only pycolmap's SIFT "
+        "cannot)"
+    )
 
 
 def extract_image(
@@ -214,7 +288,15 @@ def extract_image(
     """
     bitmap = pycolmap.Bitmap.read(str(path), False)
     if bitmap is None or bitmap.is_empty:
-        raise FeatureError(f"cannot read image {path}")
+        if not pycolmap_decodes(path.suffix):
+            raise FeatureError(
+                f"pycolmap {pycolmap.__version__} cannot read {path.suffix.lower()} images "
+                f"({path}): convert it to JPEG or PNG"
+            )
+        raise FeatureError(
+            f"pycolmap cannot read image {path} (a damaged file, or a kind of "
+            f"{path.suffix.lower()} it does not decode): convert it to JPEG or PNG"
+        )
     width, height = bitmap.width, bitmap.height
     limit = int(conf["max_image_size"])
     scale = 1.0

@@ -8,6 +8,7 @@ reference tracks, then pycolmap's LO-RANSAC absolute pose and its refinement.
 from __future__ import annotations
 
 import logging
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ import numpy as np
 import pycolmap
 import torch
 from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..config import ConfigError, merge_conf
 from ..errors import UserError
@@ -28,7 +30,9 @@ from .localize_outputs import (
     OutputExistsError,
     check_free,
     check_outputs_free,
+    check_reference_database,
     eval_path,
+    find_reference_database,
     log_path,
     write_outputs,
 )
@@ -45,7 +49,9 @@ __all__ = [
     "check_conf",
     "check_free",
     "check_outputs_free",
+    "check_reference_database",
     "eval_path",
+    "find_reference_database",
     "log_path",
     "main",
     "refuse_sfm_only",
@@ -113,52 +119,6 @@ def check_conf(conf: Mapping[str, Any], devices: bool = True) -> None:
     integer(conf["seed"], "seed", -1, " (-1: random)")
     check_features(conf["features"], "features", sfm=False)
     check_retrieval_conf(conf["descriptors"], devices=devices)
-
-
-def find_reference_database(reference: Path, database: Path | None = None) -> Path:
-    """``database`` or ``database.db`` in the model folder or its parent (megaloc-sfm layout)."""
-    if database is not None:
-        if not Path(database).is_file():
-            raise LocalizationError(f"reference database not found: {database}")
-        return Path(database)
-    for cand in (reference / "database.db", reference.parent / "database.db"):
-        if cand.is_file():
-            return cand
-    raise LocalizationError(
-        f"no COLMAP database.db in {reference} or {reference.parent}: the reference SIFT "
-        "keypoints are needed; pass --reference-db (megaloc-sfm writes it beside sfm/)"
-    )
-
-
-def check_reference_database(path: Path, names: Sequence[str]) -> None:
-    """Refuse a ``path`` that is not a COLMAP database holding every image of ``names``
-    (read-only: pycolmap would write its schema into any file it is given)."""
-    import sqlite3
-
-    advice = "give the database.db the model was built from (--reference-db)"
-    try:
-        with Path(path).open("rb") as fd:
-            head = fd.read(16)
-    except OSError as err:
-        raise LocalizationError(f"cannot read the reference database {path}: {err}") from None
-    if head != b"SQLite format 3\x00":
-        raise LocalizationError(f"{path} is not a COLMAP database (not an SQLite file); {advice}")
-    try:
-        con = sqlite3.connect(Path(path).absolute().as_uri() + "?mode=ro", uri=True)
-        try:
-            stored = {row[0] for row in con.execute("SELECT name FROM images")}
-            con.execute("SELECT image_id FROM keypoints LIMIT 1").fetchall()
-        finally:
-            con.close()
-    except sqlite3.Error as err:
-        raise LocalizationError(f"{path} is not a COLMAP database ({err}); {advice}") from None
-    missing = sorted(set(names) - stored)
-    if missing:
-        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
-        raise LocalizationError(
-            f"{len(missing)} registered image(s) of the reference model are not in the database "
-            f"{path}: {', '.join(missing[:5])}{more}; {advice}"
-        )
 
 
 def retrieve(q: np.ndarray, db: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -249,6 +209,41 @@ def localize_one(
     return {**out, "success": True, "cam_from_world": result["cam_from_world"]}
 
 
+def _query(
+    conf: Mapping[str, Any],
+    query: tuple[Path, str],
+    listed: Any,
+    rec: pycolmap.Reconstruction,
+    index: ReferenceIndex,
+    sift: tuple[Mapping[str, Any], Any],
+    retrieved: Sequence[str],
+) -> tuple[dict[str, Any], Any]:
+    """``(log entry, cam_from_world or None)`` of the query ``query`` (folder, name), SIFT by
+    ``sift`` (settings, extractor). A query pycolmap cannot read fails, its reason logged:
+    the others go on."""
+    path, name = query[0] / query[1], query[1]
+    try:
+        xy, desc, (w, h) = features.extract_image(path, sift[0], sift[1])
+    except Exception as err:  # FeatureError, or pycolmap's own: this query alone fails
+        reason = f"SIFT could not run: {err}"
+        logger.warning("%s: failed, %s", name, reason)
+        return {"intrinsics": None, "keypoints": 0, "success": False, "inliers": 0,
+                "reason": reason}, None  # fmt: skip
+    qcam = camera_for_query(path, w, h, listed, rec)
+    res = localize_one(conf, xy, desc, qcam, retrieved, index)
+    logger.info("%s: intrinsics from %s, %s inliers, %s", name, qcam.source,
+                res.get("inliers", 0), "ok" if res["success"] else "failed")  # fmt: skip
+    kept = {k: v for k, v in res.items() if k != "cam_from_world"}
+    return {"intrinsics": qcam.source, "keypoints": len(xy), **kept}, res.get("cam_from_world")
+
+
+def _console_loggers() -> list[logging.Logger]:
+    """The root logger when it has a console handler (the CLI's: its format is kept), else
+    none, so that a library caller's logging stays as it is."""
+    console = [h for h in logging.root.handlers if isinstance(h, logging.StreamHandler)]
+    return [logging.root] if any(h.stream in (sys.stdout, sys.stderr) for h in console) else []
+
+
 def main(
     conf: Mapping[str, Any] | None,
     reference: Path,
@@ -335,34 +330,20 @@ def _localize(
     poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     log: dict[str, Any] = {}
     try:
-        for qi, name in enumerate(tqdm(qnames, desc="localize", unit="query")):
-            retrieved = [db_names[j] for j in idx[qi]]
-            xy, desc, (w, h) = features.extract_image(qdir / name, feat, extractor)
-            qcam = camera_for_query(qdir / name, w, h, qlist.get(name), rec)
-            res = localize_one(conf, xy, desc, qcam, retrieved, index)
-            entry = {
-                "retrieved": retrieved,
-                "scores": [round(float(s), 5) for s in scores[qi]],
-                "intrinsics": qcam.source,
-                "keypoints": len(xy),
-                **{k: v for k, v in res.items() if k != "cam_from_world"},
-                "fallback": False,
-            }
-            logger.info(
-                "%s: intrinsics from %s, %s inliers, %s",
-                name,
-                qcam.source,
-                entry.get("inliers", 0),
-                "ok" if res["success"] else "failed",
-            )
-            pose = res.get("cam_from_world")
-            if pose is None and conf["fallback"] == "top1":
-                pose = index.by_name[retrieved[0]].cam_from_world()
-                entry["fallback"] = True
-            if pose is not None:
-                R = np.asarray(pose.rotation.matrix())
-                poses[name] = (rotmat_to_quat(R), np.asarray(pose.translation, np.float64))
-            log[name] = entry
+        with logging_redirect_tqdm(loggers=_console_loggers()):  # log lines above the bar
+            for qi, name in enumerate(tqdm(qnames, desc="localize", unit="query", disable=None)):
+                retrieved = [db_names[j] for j in idx[qi]]
+                res, pose = _query(conf, (qdir, name), qlist.get(name), rec, index,
+                                   (feat, extractor), retrieved)  # fmt: skip
+                scores_i = [round(float(s), 5) for s in scores[qi]]
+                entry = {"retrieved": retrieved, "scores": scores_i, **res, "fallback": False}
+                if pose is None and conf["fallback"] == "top1":
+                    pose = index.by_name[retrieved[0]].cam_from_world()
+                    entry["fallback"] = True
+                if pose is not None:
+                    R = np.asarray(pose.rotation.matrix())
+                    poses[name] = (rotmat_to_quat(R), np.asarray(pose.translation, np.float64))
+                log[name] = entry
     finally:
         index.close()
 

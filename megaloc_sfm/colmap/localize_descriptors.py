@@ -263,5 +263,6 @@ def _update(
         shown = "; ".join(f"{k}: {v}" for k, v in list(report.failed.items())[:3])
         raise UserError(
             f"MegaLoc could not describe {len(report.failed)} image(s) of {cache.image_dir}: "
-            f"{shown}"
+            f"{shown}{' ...' if len(report.failed) > 3 else ''}. Replace or remove these "
+            "files, or (queries) pass a query list that names only the readable ones"
         )

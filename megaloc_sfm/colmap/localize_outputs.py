@@ -1,4 +1,5 @@
-"""megaloc-localize's output files: ``poses.txt``, ``poses_log.json`` and ``poses_eval.json``.
+"""megaloc-localize's output files (``poses.txt``, ``poses_log.json``, ``poses_eval.json``),
+and the checks of its reference database.
 
 The three always describe one run: the poses are written after their log, and the
 evaluation of an earlier run's poses is removed before new poses take their place
@@ -60,7 +61,7 @@ def check_outputs_free(output: Path) -> None:
 
 def _read_json(path: Path) -> Any:
     try:
-        return json.loads(Path(path).read_text())
+        return json.loads(Path(path).read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, ValueError):
         return None
 
@@ -105,7 +106,7 @@ def write_outputs(output: Path, poses: Mapping[str, Any], log: Mapping[str, Any]
     tmp_log = log_file.with_name(log_file.name + ".tmp")
     tmp_poses = output.with_name(output.name + ".tmp")
     try:
-        tmp_log.write_text(json.dumps(log, indent=2))
+        tmp_log.write_text(json.dumps(log, indent=2), encoding="utf-8")
         write_poses(tmp_poses, poses)
         stale = eval_path(output)
         if stale.exists():
@@ -117,3 +118,52 @@ def write_outputs(output: Path, poses: Mapping[str, Any], log: Mapping[str, Any]
     finally:
         tmp_log.unlink(missing_ok=True)
         tmp_poses.unlink(missing_ok=True)
+
+
+# --- the reference database ---------------------------------------------------------------
+
+
+def find_reference_database(reference: Path, database: Path | None = None) -> Path:
+    """``database`` or ``database.db`` in the model folder or its parent (megaloc-sfm layout)."""
+    if database is not None:
+        if not Path(database).is_file():
+            raise LocalizationError(f"reference database not found: {database}")
+        return Path(database)
+    for cand in (reference / "database.db", reference.parent / "database.db"):
+        if cand.is_file():
+            return cand
+    raise LocalizationError(
+        f"no COLMAP database.db in {reference} or {reference.parent}: the reference SIFT "
+        "keypoints are needed; pass --reference-db (megaloc-sfm writes it beside sfm/)"
+    )
+
+
+def check_reference_database(path: Path, names: Sequence[str]) -> None:
+    """Refuse a ``path`` that is not a COLMAP database holding every image of ``names``
+    (read-only: pycolmap would write its schema into any file it is given)."""
+    import sqlite3
+
+    advice = "give the database.db the model was built from (--reference-db)"
+    try:
+        with Path(path).open("rb") as fd:
+            head = fd.read(16)
+    except OSError as err:
+        raise LocalizationError(f"cannot read the reference database {path}: {err}") from None
+    if head != b"SQLite format 3\x00":
+        raise LocalizationError(f"{path} is not a COLMAP database (not an SQLite file); {advice}")
+    try:
+        con = sqlite3.connect(Path(path).absolute().as_uri() + "?mode=ro", uri=True)
+        try:
+            stored = {row[0] for row in con.execute("SELECT name FROM images")}
+            con.execute("SELECT image_id FROM keypoints LIMIT 1").fetchall()
+        finally:
+            con.close()
+    except sqlite3.Error as err:
+        raise LocalizationError(f"{path} is not a COLMAP database ({err}); {advice}") from None
+    missing = sorted(set(names) - stored)
+    if missing:
+        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        raise LocalizationError(
+            f"{len(missing)} registered image(s) of the reference model are not in the database "
+            f"{path}: {', '.join(missing[:5])}{more}; {advice}"
+        )

@@ -214,7 +214,7 @@ def read_poses(path: str | Path) -> dict[str, Pose]:
     if not path.is_file():
         raise PoseFileError(f"pose file not found: {path}")
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # a BOM is no name
     except (OSError, UnicodeDecodeError) as err:
         raise PoseFileError(
             f"cannot read the pose file {path} ({err}); it must be UTF-8 text with "
@@ -244,6 +244,6 @@ def write_poses(path: str | Path, poses: Mapping[str, Pose]) -> Path:
         vals = " ".join(f"{v:.10g}" for v in [*np.asarray(q), *np.asarray(t)])
         lines.append(f"{name} {vals}\n")
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(lines))
+    tmp.write_text("".join(lines), encoding="utf-8")  # names of any script, any locale
     tmp.replace(path)
     return path

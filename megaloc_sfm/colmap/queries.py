@@ -47,9 +47,11 @@ def find_queries(
     ``queries`` is a folder of images (searched recursively), one image file (a
     single query), or an hloc query list whose names are relative to
     ``query_images`` (default: the list's folder). A list is checked in full
-    before any work: every named image exists and has the size the list gives.
+    before any work: every named image exists and has the size the list gives. Listed
+    names are made relative to that folder as ``megaloc-extract --image-list`` makes them
+    (``./a.jpg`` is ``a.jpg``): the names of the descriptors and of the returned cameras.
     """
-    from ..io.images import IMAGE_EXTENSIONS, list_images
+    from ..io.images import IMAGE_EXTENSIONS, list_images, relative_name
     from ..io.pairs import GLOB_CHARS, list_files
 
     queries = Path(queries)
@@ -72,13 +74,14 @@ def find_queries(
                 f"--queries {queries} is one image: --query-images goes with a query list only"
             )
         return queries.parent, [queries.name], {}
+    qdir = Path(query_images) if query_images else queries.parent
     qlist: dict[str, ListedCamera] = {}
     for f in list_files(queries, "query list"):
-        for name, cam in read_query_list(f).items():
+        for raw, cam in read_query_list(f).items():
+            name = relative_name(raw, qdir, str(f))
             if name in qlist and qlist[name] != cam:
-                raise QueryListError(f"{f} gives {name} other intrinsics than an earlier list")
+                raise QueryListError(f"{f} gives {raw} other intrinsics than an earlier line")
             qlist[name] = cam
-    qdir = Path(query_images) if query_images else queries.parent
     names = list(qlist)
     list_images(qdir, names)  # checks the listed files exist
     check_listed_sizes(qdir, qlist, queries)
@@ -87,12 +90,12 @@ def find_queries(
 
 def check_listed_sizes(qdir: Path, qlist: dict[str, ListedCamera], where: Path) -> None:
     """Refuse (listing them) queries whose image is not the WIDTH x HEIGHT their line gives."""
-    from PIL import Image
+    from ..io.images import open_header
 
     wrong = []
     for name, cam in qlist.items():
         try:
-            with Image.open(qdir / name) as im:  # reads the header only
+            with open_header(qdir / name) as im:  # the header only, of an image of any size
                 size = im.size
         except OSError:
             continue  # an unreadable image is reported by the descriptor stage
@@ -109,7 +112,7 @@ def check_listed_sizes(qdir: Path, qlist: dict[str, ListedCamera], where: Path) 
 def read_query_list(path: Path) -> dict[str, ListedCamera]:
     """Read ``name MODEL W H params...`` lines (hloc's query list with intrinsics)."""
     try:
-        text = Path(path).read_text()
+        text = Path(path).read_text(encoding="utf-8-sig")  # a BOM is no name
     except UnicodeDecodeError:
         raise QueryListError(
             f"--queries {path} is neither a folder, an image nor a text query list; give a "

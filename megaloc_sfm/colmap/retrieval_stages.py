@@ -142,7 +142,12 @@ def megaloc_descriptors(
     failed = dict(getattr(report, "failed", {}) or {})
     if failed:
         shown = "; ".join(f"{k}: {v}" for k, v in list(failed.items())[:3])
-        raise UserError(f"MegaLoc could not describe {len(failed)} image(s): {shown}")
+        more = f" (and {len(failed) - 3} more)" if len(failed) > 3 else ""
+        raise UserError(
+            f"MegaLoc could not describe {len(failed)} image(s) of {images}: {shown}{more}. "
+            "Replace or remove these files, or leave them out with --image-list (the images "
+            "to use, one name per line)"
+        )
     return {"extracted": len(report.extracted), "skipped": len(report.skipped)}
 
 

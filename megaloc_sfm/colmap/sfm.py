@@ -30,7 +30,7 @@ from .folder_lock import LOCK_NAME, hold_outputs
 from .retrieval_stages import file_pairs, megaloc_pairs
 from .runner import RUN_RECORD, ColmapLog, OutputExistsError, Runner
 from .sfm_conf import RETRIEVALS, check_conf, default_conf, mapping_settings, pairs_name
-from .sfm_summary import PLOT_NAME, SFM_NAME, SUMMARY_NAME, finish
+from .sfm_summary import DATABASE_NAME, PLOT_NAME, SFM_NAME, SUMMARY_NAME, finish
 from .state import STATE_NAME, file_signature, fingerprint
 from .weights_id import weights_identity
 
@@ -47,7 +47,6 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 DESCRIPTORS_NAME = "global-feats-megaloc.h5"
-DATABASE_NAME = "database.db"
 CONFIG_NAME = "config.yaml"
 WORK_NAME = "mapper-work"
 RUN_FILES = (CONFIG_NAME, SUMMARY_NAME, PLOT_NAME)  # the files of the run as a whole
@@ -163,6 +162,8 @@ def main(
     Raises:
         MappingError: no model, or fewer than ``min_registered`` images
             registered (everything built so far is kept, summary included).
+        FeatureError: images of a format pycolmap cannot read (WebP with pycolmap 4.2.1),
+            named before anything is written.
         WeightsError: MegaLoc weights not found (retrieval ``megaloc`` only).
         FolderBusyError: another megaloc-sfm writes ``outputs`` (or a
             megaloc-localize reads its model).
@@ -174,6 +175,7 @@ def main(
     images, outputs = Path(images), Path(outputs)
     writable_folder(outputs, "--outputs")
     names = scan_images(images, outputs, image_list)
+    features.check_decodable(images, names)  # a WebP would fail SIFT after the descriptors
     checked = _check(conf, images, outputs, names, weights, model, overwrite)
     outputs.mkdir(parents=True, exist_ok=True)
     with hold_outputs(outputs):

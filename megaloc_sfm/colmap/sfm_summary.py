@@ -16,6 +16,7 @@ from .runner import Runner, logs_built_with
 logger = logging.getLogger(__name__)
 
 SFM_NAME = "sfm"
+DATABASE_NAME = "database.db"
 SUMMARY_NAME = "summary.json"
 PLOT_NAME = "sfm-topdown.png"
 
@@ -59,39 +60,83 @@ def finish(
         summary.update(reconstruction.model_stats(rec, len(names)))
         summary["registered_of_total"] = f"{summary['registered']}/{len(names)}"
         summary["unregistered"] = sorted(set(names) - set(reconstruction.registered_names(rec)))
-        summary["plot"] = _plot(rec, outputs / PLOT_NAME)
+        title = (
+            f"top-down view: {summary['registered']} of {len(names)} images registered, "
+            f"{summary['points']} points"
+        )
+        summary["plot"] = _plot(rec, outputs / PLOT_NAME, title)
     else:
         summary.update({"registered": 0, "total": len(names)})
         (outputs / PLOT_NAME).unlink(missing_ok=True)  # it showed a model that is gone
     _write_json(summary, outputs / SUMMARY_NAME)
     if rec is None:
-        hint = {
-            "exhaustive": "a larger --max-image-size or photos that overlap more",
-            "file": "more pairs in the pairs file, --retrieval exhaustive or a larger "
-            "--max-image-size",
-        }.get(
-            conf["retrieval"], "--retrieval exhaustive, a larger --num or a larger --max-image-size"
-        )
         raise reconstruction.MappingError(
             f"no model could be built from {len(names)} images ({match_info.get('verified')} "
             f"verified pairs of {pair_info.get('pairs')} listed); outputs kept in {outputs}. "
-            f"Try {hint}"
+            f"Try {advice(conf, outputs / DATABASE_NAME)}"
         )
-    need = int(conf["min_registered"])
-    if summary["registered"] < need:
+    got, need = summary["registered"], int(conf["min_registered"])
+    if got < need:
         raise reconstruction.MappingError(
-            f"only {summary['registered']} of {len(names)} images registered, fewer than "
-            f"--min-registered {need}; the model and summary are kept in {outputs}"
+            f"only {got} of {len(names)} images registered, fewer than --min-registered {need}; "
+            f"the model and summary are kept in {outputs}. To register more, try "
+            f"{advice(conf, outputs / DATABASE_NAME)}"
+        )
+    if 2 * got < len(names):  # a model, but of a small part of the images
+        logger.warning(
+            "only %d of %d images registered (the model is in %s); to register more, try %s",
+            got,
+            len(names),
+            sfm_dir,
+            advice(conf, outputs / DATABASE_NAME),
         )
     return sfm_dir
 
 
-def _plot(rec: pycolmap.Reconstruction, path: Path) -> str | None:
+def advice(conf: Mapping[str, Any], database: Path) -> str:
+    """What may register more images, for the settings ``conf`` of a run: the global mapper
+    (walks and video: the incremental one often fails on forward motion), denser pairs, and
+    a larger SIFT size when SIFT saw the images (``database``'s cameras) downscaled."""
+    tips = []
+    if conf["mapping"]["mapper"] == "incremental":
+        tips.append("--mapper global (the better one for walks and video)")
+    tips += {
+        "megaloc": ["--retrieval exhaustive", f"a larger --num (it is {conf['num_pairs']})"],
+        "sequential": [
+            "--retrieval exhaustive",
+            f"more neighbours (--set sequential_overlap={2 * int(conf['sequential_overlap'])})",
+        ],
+        "file": ["more pairs in the pairs file", "--retrieval exhaustive"],
+    }.get(conf["retrieval"], ["photos that overlap more"])
+    size, side = int(conf["features"]["max_image_size"]), _long_side(database)
+    if size > 0 and side is not None and size < side:
+        tips.append(f"a larger --max-image-size (it is {size}, the images' long side {side} px)")
+    return " or ".join(tips) if len(tips) < 3 else ", ".join(tips[:-1]) + f" or {tips[-1]}"
+
+
+def _long_side(database: Path) -> int | None:
+    """The long side of the largest camera in ``database``, px (None: not known)."""
+    import sqlite3
+
+    if not database.is_file():
+        return None
+    try:
+        con = sqlite3.connect(database.absolute().as_uri() + "?mode=ro", uri=True)
+        try:
+            row = con.execute("SELECT MAX(MAX(width, height)) FROM cameras").fetchone()
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return None
+    return int(row[0]) if row and row[0] is not None else None
+
+
+def _plot(rec: pycolmap.Reconstruction, path: Path, title: str | None = None) -> str | None:
     """Draw the top-down plot at ``path``; on failure warn and leave no plot (not an old one)."""
     try:
         from ..viz import plot_reconstruction_topdown
 
-        plot_reconstruction_topdown(rec, path)
+        plot_reconstruction_topdown(rec, path, title=title)
     except Exception as err:  # a plot must never lose a finished model
         logger.warning("could not draw %s: %s", path, err)
         path.unlink(missing_ok=True)

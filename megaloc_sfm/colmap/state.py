@@ -63,7 +63,7 @@ class StageState:
         if not self.path.is_file():
             return {}
         try:
-            data = json.loads(self.path.read_text())
+            data = json.loads(self.path.read_text(encoding="utf-8-sig"))
         except (OSError, ValueError):  # JSONDecodeError, UnicodeDecodeError
             data = None
         if not isinstance(data, dict):
@@ -149,7 +149,7 @@ class StageState:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
         try:
-            tmp.write_text(json.dumps(self.data, indent=2, sort_keys=True))
+            tmp.write_text(json.dumps(self.data, indent=2, sort_keys=True), encoding="utf-8")
             tmp.replace(self.path)
         finally:
             tmp.unlink(missing_ok=True)

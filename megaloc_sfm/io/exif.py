@@ -47,13 +47,17 @@ class GpsPosition:
 
 
 def _exif(path: str | Path) -> tuple[Any, tuple[int, int]]:
-    from PIL import Image, UnidentifiedImageError
+    """The EXIF and the stored size, from the header: of an image of any size (Pillow's
+    decompression-bomb limit is for decoding pixels, which this does not)."""
+    from PIL import Image
+
+    from .images import open_header
 
     path = Path(path)
     try:
-        with Image.open(path) as im:
+        with open_header(path) as im:
             return im.getexif(), im.size
-    except (OSError, UnidentifiedImageError) as err:
+    except (OSError, Image.DecompressionBombError) as err:  # UnidentifiedImageError: OSError
         raise ExifReadError(f"cannot read image {path} for its EXIF: {err}") from err
 
 

@@ -10,6 +10,7 @@ after the name are allowed).
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -69,9 +70,10 @@ def write_pairs(
 
 
 def read_text(path: Path, what: str, layout: str) -> str:
-    """The text of ``path``; PairsFileError naming ``what`` and the file when it is not UTF-8."""
+    """The text of ``path`` (a UTF-8 byte-order mark dropped); PairsFileError naming ``what``
+    and the file when it is not UTF-8."""
     try:
-        return path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
         raise PairsFileError(
             f"{what} {path} is not a UTF-8 text file; give a text file with {layout}"
@@ -96,6 +98,29 @@ def read_pairs(path: str | Path) -> list[tuple[str, str]]:
     return pairs
 
 
+_CAMERA_MODEL = re.compile(r"[A-Z][A-Z0-9_]+")
+
+
+def listed_name(line: str) -> str:
+    """The image name of a list line: the whole line, or its first token when the line is
+    hloc's ``name MODEL W H params...`` (a query list with intrinsics is an image list
+    to hloc too). A name with spaces stays whole, to be refused as such."""
+    parts = line.split()
+    if len(parts) >= 5 and _CAMERA_MODEL.fullmatch(parts[1]) and _numbers(parts[2:]):
+        return parts[0]
+    return line
+
+
+def _numbers(fields: Sequence[str]) -> bool:
+    """Integer width and height, then numeric camera parameters."""
+    try:
+        int(fields[0]), int(fields[1])
+        [float(f) for f in fields[2:]]
+    except ValueError:
+        return False
+    return True
+
+
 GLOB_CHARS = frozenset("*?[")
 
 
@@ -117,7 +142,10 @@ def list_files(path: str | Path, what: str = "image list") -> list[Path]:
 
 def read_image_list(path: str | Path) -> list[str]:
     """Names of an hloc image list (or of the lists a glob pattern matches): the first token
-    per line, in file order, deduplicated."""
+    per line, in file order, deduplicated, normalised as ``megaloc-extract --image-list``
+    normalises them (``./a.jpg`` and ``x/../a.jpg`` are ``a.jpg``)."""
+    from .images import normalise_name
+
     names: dict[str, None] = {}
     for f in list_files(path):
         if not f.is_file():
@@ -125,7 +153,7 @@ def read_image_list(path: str | Path) -> list[str]:
         for line in read_text(f, "image list", "one image name per line").splitlines():
             line = line.strip()
             if line and not line.startswith("#"):
-                names.setdefault(line.split()[0], None)
+                names.setdefault(normalise_name(line.split()[0]), None)
     if not names:
         raise PairsFileError(f"image list {path} names no image")
     return list(names)

@@ -50,7 +50,7 @@ def clear_pictures(folder: Path) -> int:
     if not manifest.is_file():
         return 0
     gone = 0
-    for line in manifest.read_text().splitlines():
+    for line in manifest.read_text(encoding="utf-8-sig").splitlines():
         rel = Path(line.strip())
         if not line.strip() or rel.is_absolute() or ".." in rel.parts:
             continue  # only paths this module wrote: relative, inside the folder
@@ -72,7 +72,7 @@ def record_pictures(folder: Path, paths: Sequence[Path]) -> None:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     rels = [Path(os.path.relpath(p, folder)).as_posix() for p in paths]
-    with open(folder / MANIFEST, "a") as f:
+    with open(folder / MANIFEST, "a", encoding="utf-8") as f:
         f.writelines(f"{r}\n" for r in rels if not r.startswith("../"))
 
 
@@ -90,7 +90,7 @@ def foreign_files(folder: Path, within: Sequence[str] | None = None) -> list[str
     if not folder.is_dir():
         return []
     manifest = folder / MANIFEST
-    ours = set(manifest.read_text().splitlines()) if manifest.is_file() else set()
+    ours = set(manifest.read_text(encoding="utf-8-sig").splitlines() if manifest.is_file() else [])
 
     def not_ours(rel: str) -> bool:
         if Path(rel).name in (MANIFEST, PARTIAL) or rel in ours or _TMP.sub("", rel) in ours:

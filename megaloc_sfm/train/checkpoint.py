@@ -300,7 +300,7 @@ def read_best(output: Path) -> dict[str, Any] | None:
 
 def log_metrics(output: Path, record: dict[str, Any]) -> None:
     try:
-        with (output / METRICS_FILE).open("a") as f:
+        with (output / METRICS_FILE).open("a", encoding="utf-8") as f:
             f.write(json.dumps(record) + "\n")
     except OSError as err:
         raise _write_error(output / METRICS_FILE, err, output) from None
@@ -312,7 +312,7 @@ def truncate_metrics(output: Path, step: int) -> int:
     path = output / METRICS_FILE
     if not path.is_file():
         return 0
-    lines = path.read_text().splitlines()
+    lines = path.read_text(encoding="utf-8-sig").splitlines()
     kept = []
     for line in lines:
         try:
@@ -325,6 +325,6 @@ def truncate_metrics(output: Path, step: int) -> int:
     if len(kept) == len(lines):
         return 0
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(f"{line}\n" for line in kept))
+    tmp.write_text("".join(f"{line}\n" for line in kept), encoding="utf-8")
     os.replace(tmp, path)
     return len(lines) - len(kept)

@@ -2,7 +2,10 @@
 
 A set is a database folder, a query folder and a ground-truth file whose
 lines read ``query_name positive_db_name ...`` (``#`` comments), like
-``data/corridor`` (``query/``, ``ref/``, ``ground_truth.txt``).
+``data/corridor`` (``query/``, ``ref/``, ``ground_truth.txt``). Images are read and
+preprocessed as ``megaloc-eval --conf megaloc-<val.image_size>`` reads them (the
+extraction preset's preprocessing, in float32), so that the recall reported here is
+the one megaloc-eval reports on ``val.root``.
 """
 
 from __future__ import annotations
@@ -11,13 +14,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from ..config import ConfigError
 from ..errors import UserError
+from ..evaluate import same_files
 from ..recall import first_positive_rank, recall_from_ranks
-from .augment import resize_square
+from ..retrieval import topk
 
 RECALL_NS = (1, 5, 10)  # the recalls computed; val.metric picks one of them
 
@@ -36,23 +39,35 @@ default_conf: dict[str, Any] = {
 }
 
 
+def eval_preprocessing(size: int) -> dict[str, Any]:
+    """The preprocessing of the extraction preset ``megaloc-<size>``, the one megaloc-eval
+    uses with ``--conf megaloc-<size>`` (``megaloc``: 322)."""
+    from ..extract_conf import get_conf
+
+    return get_conf(f"megaloc-{int(size)}")["preprocessing"]
+
+
+def model_input(paths: Sequence[Path], size: int) -> torch.Tensor:
+    """The network input ``[N, 3, H, W]`` (normalised float32) of ``paths``, as megaloc-eval
+    builds it: :func:`megaloc_sfm.io.images.read_image` then
+    :func:`megaloc_sfm.extract_conf.preprocess` with :func:`eval_preprocessing`."""
+    from ..extract_conf import preprocess
+    from ..io.images import read_image
+
+    prep = eval_preprocessing(size)
+    orient = bool(prep["exif_orientation"])
+    return torch.stack([preprocess(read_image(p, exif_orientation=orient), prep) for p in paths])
+
+
 @torch.no_grad()
 def describe(
     model: torch.nn.Module, paths: Sequence[Path], size: int, batch: int, device: torch.device
 ) -> torch.Tensor:
-    """Descriptors ``[N, 8448]`` of images resized to ``size x size`` (float32, on ``device``)."""
-    from ..io.images import read_image
-    from ..models.megaloc import IMAGENET_MEAN, IMAGENET_STD
-
-    mean = torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1)
+    """Descriptors ``[N, 8448]`` of images preprocessed by :func:`model_input` (float32, on
+    ``device``; no autocast, as megaloc-eval's default fp32 precision)."""
     out = []
     for i in range(0, len(paths), batch):
-        arr = np.stack([resize_square(read_image(p), size) for p in paths[i : i + batch]])
-        x = torch.from_numpy(arr).to(device).permute(0, 3, 1, 2).float() / 255.0
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            d = model((x - mean) / std)
-        out.append(d.float())
+        out.append(model(model_input(paths[i : i + batch], size).to(device)).float())
     return torch.cat(out)
 
 
@@ -71,9 +86,13 @@ class ValidationSet:
                     f"validation folder not found: {d} (see val.queries / val.database)"
                 )
         self.queries, self.database = list_images(self.query_dir), list_images(self.db_dir)
-        self.positives, _ = read_ground_truth_file(
+        positives, _ = read_ground_truth_file(
             root / conf["ground_truth"], self.queries, self.database
         )
+        # a query that is also a database image (one folder as both, a link) is left out of
+        # its own ranking and positives, as megaloc-eval does
+        self.own = same_files(self.query_dir, self.queries, self.db_dir, self.database)
+        self.positives = [p[p != o] for p, o in zip(positives, self.own, strict=True)]
         self.conf = conf
         if not any(len(p) for p in self.positives):
             raise UserError(
@@ -81,7 +100,8 @@ class ValidationSet:
             )
         # R@N with N >= the database size counts every query (100% whatever the model), as
         # megaloc-eval leaves them out; the metric that picks the best weights must be kept
-        self.ns = [n for n in RECALL_NS if n < len(self.database)]
+        num_db = len(self.database) - (1 if (self.own >= 0).any() else 0)
+        self.ns = [n for n in RECALL_NS if n < num_db]
         metric = conf["metric"]
         if metric not in {f"R@{n}" for n in self.ns}:
             kept = ", ".join(f"R@{n}" for n in self.ns) or "none"
@@ -102,7 +122,9 @@ class ValidationSet:
         d = describe(model, [self.db_dir / n for n in self.database], size, batch, device)
         model.train(was_training)
         k = max(self.ns)
-        ranked = torch.topk(q @ d.T, k, dim=1).indices.cpu().numpy()
+        # megaloc-eval's top-k: ties by lower index, a query's own file excluded
+        _, ranked = topk(q, d, k, exclude=torch.from_numpy(self.own), device=device)
+        ranked = ranked.numpy()
         first = first_positive_rank(ranked, self.positives)  # -1 for queries without positive
         if self.conf["without_positive"] == "skip":
             first = first[[i for i, p in enumerate(self.positives) if len(p)]]

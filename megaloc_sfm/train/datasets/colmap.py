@@ -43,7 +43,11 @@ def find_models(paths: str | Path | list) -> list[Path]:
         if any((p / f).is_file() for f in _MODEL_FILES):
             out.append(p)
         elif p.is_dir():
-            subs = sorted(d for d in p.iterdir() if any((d / f).is_file() for f in _MODEL_FILES))
+            subs = sorted(
+                d
+                for d in p.iterdir()
+                if d.name[0] != "." and any((d / f).is_file() for f in _MODEL_FILES)
+            )
             out.extend(subs)
         else:
             raise DatasetError(f"COLMAP reconstruction not found: {p}")

@@ -7,8 +7,10 @@ Layout::
       place_b/ ...
 
 Every folder (at any depth) that directly holds at least ``min_images``
-images is a place; nested folders are separate places. Images of two
-different folders must not show the same place.
+images is a place; nested folders are separate places. Hidden files and
+folders (a name starting with ``.``: ``.ipynb_checkpoints/``, ``._x.jpg``) are
+no images and no places. Images of two different folders must not show the same
+place.
 """
 
 from __future__ import annotations

@@ -57,7 +57,7 @@ def read_city(root: Path, city: str) -> dict[int, list[ImageRef]]:
     path = root / "Dataframes" / f"{city}.csv"
     if not path.is_file():
         raise DatasetError(f"GSV-Cities dataframe not found: {path}")
-    with path.open(newline="") as f:
+    with path.open(newline="", encoding="utf-8-sig") as f:  # a BOM is no column name
         reader = csv.DictReader(f)
         missing = [c for c in COLUMNS if c not in (reader.fieldnames or [])]
         if missing:
@@ -98,7 +98,7 @@ class GSVCitiesSource(GroupSource):
     ) -> None:
         self.root = require_dir(root, "GSV-Cities dataset")
         if not cities:
-            cities = sorted(p.stem for p in (self.root / "Dataframes").glob("*.csv"))
+            cities = sorted(p.stem for p in (self.root / "Dataframes").glob("[!.]*.csv"))
         if not cities:
             raise DatasetError(f"no Dataframes/*.csv under {self.root}")
         self.groups: list[list[ImageRef]] = []

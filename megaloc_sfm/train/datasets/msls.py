@@ -79,7 +79,7 @@ default_conf: dict[str, Any] = {
 
 
 def _read_csv(path: Path) -> dict[str, dict[str, str]]:
-    with path.open(newline="") as f:
+    with path.open(newline="", encoding="utf-8-sig") as f:  # a BOM is no column name
         return {row["key"]: row for row in csv.DictReader(f)}
 
 
@@ -275,7 +275,7 @@ def select_cities(base: Path, cities: list[str] | None) -> list[str]:
                 ", ".join(val),
             )
         return list(cities)
-    present = sorted(d.name for d in base.iterdir() if d.is_dir())
+    present = sorted(d.name for d in base.iterdir() if d.is_dir() and d.name[0] != ".")
     chosen = [c for c in present if c not in MSLS_VAL_CITIES]
     left_out = [c for c in present if c in MSLS_VAL_CITIES]
     if left_out:

@@ -45,7 +45,7 @@ def quat_to_rot(q: np.ndarray) -> np.ndarray:
 def read_scannet(scene: Path) -> tuple[list[Path], np.ndarray, np.ndarray]:
     """Images, centres ``[N, 3]`` and viewing directions ``[N, 3]`` of a ScanNet scene."""
     paths, centres, dirs = [], [], []
-    for pose_file in sorted((scene / "pose").glob("*.txt")):
+    for pose_file in sorted((scene / "pose").glob("[!.]*.txt")):  # not ._x.txt sidecars
         image = next(
             (
                 scene / "color" / f"{pose_file.stem}{e}"
@@ -57,7 +57,7 @@ def read_scannet(scene: Path) -> tuple[list[Path], np.ndarray, np.ndarray]:
         if image is None:
             continue
         try:
-            m = np.loadtxt(pose_file).reshape(4, 4)
+            m = np.loadtxt(pose_file, encoding="utf-8-sig").reshape(4, 4)
         except ValueError as err:
             raise DatasetError(f"bad pose file {pose_file}: {err}") from err
         if not np.isfinite(m).all():
@@ -72,7 +72,7 @@ def read_poses_txt(scene: Path) -> tuple[list[Path], np.ndarray, np.ndarray]:
     """Images, centres and viewing directions from ``scene/poses.txt`` (world-to-camera)."""
     path = scene / "poses.txt"
     paths, centres, dirs = [], [], []
-    for num, line in enumerate(path.read_text().splitlines(), 1):
+    for num, line in enumerate(path.read_text(encoding="utf-8-sig").splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
@@ -133,7 +133,7 @@ def check_conf(conf: dict[str, Any], where: str) -> None:
 
 def build(conf: dict[str, Any]) -> list[TrainSource]:
     root = require_dir(conf["root"], "posed dataset")
-    scenes = sorted(d for d in root.iterdir() if d.is_dir())
+    scenes = sorted(d for d in root.iterdir() if d.is_dir() and not d.name.startswith("."))
     if (root / "poses.txt").is_file():
         scenes = [root, *scenes]
     graphs = []

@@ -1,0 +1,177 @@
+"""Decoding one image file as RGB 8-bit (:func:`read_image`), and its header alone.
+
+Grayscale, palette, RGBA/LA (alpha dropped), CMYK, 16-bit and 32-bit images are
+converted to ``uint8 [H, W, 3]`` RGB (16-bit values scaled by 255/65535 and
+rounded); EXIF orientation is applied unless ``exif_orientation=False`` (see
+:mod:`megaloc_sfm.io.images`). Images of more than :data:`MAX_PIXELS` are refused
+before they are decoded; :func:`open_header` reads the size and EXIF of any.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import UserError
+
+#: the most pixels :func:`read_image` decodes: Pillow's decompression-bomb limit (twice its
+#: default ``Image.MAX_IMAGE_PIXELS``), about 179 Mpx, 2.9 GB while decoded and preprocessed
+MAX_PIXELS = 2 * 89_478_485
+
+
+class ImageReadError(UserError, OSError):
+    """One image file that cannot be decoded (corrupt, truncated, not an image)."""
+
+
+def to_rgb8(array: np.ndarray, mode: str = "") -> np.ndarray:
+    """Convert a decoded array to ``uint8 [H, W, 3]`` RGB.
+
+    Args:
+        array: ``[H, W]`` (gray) or ``[H, W, C]`` with C in 1, 2 (gray+alpha),
+            3 (RGB) or 4 (RGBA), of dtype uint8, uint16, int32 or float.
+        mode: "" for RGB order, "bgr" for OpenCV's channel order.
+    """
+    a = np.asarray(array)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.dtype == np.uint8:
+        pass
+    elif a.dtype in (np.uint16, np.int32, np.uint32, np.int64) or a.dtype.kind in "iu":
+        hi = 65535.0 if a.max(initial=0) <= 65535 else float(a.max())
+        a = np.rint(np.clip(a.astype(np.float64), 0, None) * (255.0 / hi)).astype(np.uint8)
+    elif a.dtype.kind == "f":
+        scale = 255.0 if np.nanmax(a, initial=0.0) <= 1.0 else 1.0
+        a = np.rint(np.clip(np.nan_to_num(a) * scale, 0, 255)).astype(np.uint8)
+    elif a.dtype == np.bool_:
+        a = a.astype(np.uint8) * 255
+    else:
+        raise ValueError(f"unsupported pixel type {a.dtype}")
+    if a.ndim == 2:
+        return np.ascontiguousarray(np.repeat(a[..., None], 3, axis=2))
+    if a.ndim != 3 or a.shape[2] not in (2, 3, 4):
+        raise ValueError(f"unsupported image shape {a.shape}")
+    if a.shape[2] == 2:
+        return np.ascontiguousarray(np.repeat(a[..., :1], 3, axis=2))
+    a = a[..., :3]
+    if mode == "bgr":
+        a = a[..., ::-1]
+    return np.ascontiguousarray(a)
+
+
+_HEADER_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def open_header(path: str | Path) -> Iterator[Any]:
+    """``PIL.Image.open`` without Pillow's decompression-bomb check (lifted while the header
+    is parsed; nothing is decoded): the size and EXIF of an image of any size."""
+    from PIL import Image
+
+    with _HEADER_LOCK:  # the limit is Pillow's global: lifted for one header at a time
+        saved = Image.MAX_IMAGE_PIXELS
+        Image.MAX_IMAGE_PIXELS = None
+        try:
+            img = Image.open(path)
+        finally:
+            Image.MAX_IMAGE_PIXELS = saved
+    with img:
+        yield img
+
+
+def _too_large(path: Path, width: int, height: int) -> ImageReadError | None:
+    if width * height <= MAX_PIXELS:
+        return None
+    return ImageReadError(
+        f"cannot read image {path}: it has {width}x{height} = {width * height / 1e6:.0f} Mpx, "
+        f"more than the {MAX_PIXELS / 1e6:.0f} Mpx that are decoded (megaloc_sfm.io.images."
+        "MAX_PIXELS); downscale a copy (e.g. magick IN -resize 50% OUT) or leave it out"
+    )
+
+
+def _read_pil(path: Path, exif_orientation: bool) -> np.ndarray:
+    from PIL import ImageOps
+
+    with open_header(path) as img:
+        big = _too_large(path, *img.size)
+        if big is not None:
+            raise big  # refused before its pixels are decoded
+        img.load()  # decodes everything: a truncated file raises here
+        if exif_orientation:
+            img = ImageOps.exif_transpose(img)
+        if img.mode in ("RGB", "L", "LA", "RGBA"):
+            return to_rgb8(np.asarray(img))
+        if img.mode.startswith(("I", "F")):
+            arr = np.asarray(img)
+            if img.mode.startswith("I;16") or img.mode == "I":
+                arr = arr.astype(np.int64)
+            return to_rgb8(arr)
+        return to_rgb8(np.asarray(img.convert("RGB")))
+
+
+def _read_cv2(path: Path, exif_orientation: bool) -> np.ndarray | None:
+    import cv2
+
+    flags = cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH
+    if not exif_orientation:
+        flags |= cv2.IMREAD_IGNORE_ORIENTATION
+    data = np.fromfile(str(path), dtype=np.uint8)
+    if data.size == 0:
+        return None
+    arr = cv2.imdecode(data, flags)
+    if arr is None:
+        return None
+    return to_rgb8(arr, "bgr")
+
+
+def _reason(err: BaseException, path: Path) -> str:
+    """The decoder's message without the file name it may repeat (it is named once)."""
+    text = str(err)
+    for form in (f" '{path}'", f' "{path}"', f" {path}"):
+        text = text.replace(form, "")
+    return text.strip() or type(err).__name__
+
+
+def read_image(path: str | Path, *, exif_orientation: bool = True) -> np.ndarray:
+    """Read one image as RGB 8-bit.
+
+    Decoded with Pillow (which refuses truncated files); files Pillow cannot
+    identify (e.g. some 16-bit-per-channel TIFFs) are tried with OpenCV. Images
+    of more than :data:`MAX_PIXELS` pixels are refused (ImageReadError, so a
+    stage reports and skips them as it does corrupt files).
+
+    Returns:
+        ``uint8 [H, W, 3]`` RGB, C-contiguous.
+    Raises:
+        ImageReadError naming the file when it cannot be decoded.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise ImageReadError(f"image not found: {path}")
+    try:
+        out = _read_pil(path, exif_orientation)
+    except ImageReadError:
+        raise
+    except (UnidentifiedImageError, ValueError, TypeError) as err:
+        try:
+            out = _read_cv2(path, exif_orientation)
+        except Exception:
+            out = None
+        if out is None:
+            raise ImageReadError(f"cannot read image {path}: {_reason(err, path)}") from err
+        big = _too_large(path, out.shape[1], out.shape[0])
+        if big is not None:
+            raise big from err
+    except (OSError, SyntaxError, EOFError, Image.DecompressionBombError) as err:
+        raise ImageReadError(f"cannot read image {path}: {_reason(err, path)}") from err
+    if not out.flags.writeable:  # arrays viewing Pillow's buffer are read-only
+        out = out.copy()
+    if out.shape[0] == 0 or out.shape[1] == 0:
+        raise ImageReadError(f"cannot read image {path}: it has no pixels")
+    return out

@@ -1,0 +1,116 @@
+"""megaloc-localize on real photos: a query pycolmap cannot read, and its progress output."""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import re
+import sys
+from pathlib import Path
+
+import pycolmap
+import pytest
+from conftest import PYCOLMAP_THREADS, copy_images
+from PIL import Image
+
+from megaloc_sfm.cli import common
+from megaloc_sfm.colmap import localize, sfm
+from megaloc_sfm.colmap.pose_eval import read_poses
+
+REFERENCE = [f"{i:02d}.jpg" for i in range(1, 9)]
+CONF = {"num": 8, "descriptors": {"preset": "megaloc-max224", "conf": {"device": "cpu"}}}
+LOG_LINE = re.compile(r"\[\d\d:\d\d:\d\d megaloc_sfm\.[\w.]+ (INFO|WARNING)\] ")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
+    """8 frames of the Lund walk, sequential pairs, global mapper, SIFT at 640 px."""
+    out = tmp_path_factory.mktemp("lund_reference")
+    conf = {
+        "retrieval": "sequential",
+        "features": {"max_image_size": 640, "num_threads": int(PYCOLMAP_THREADS)},
+        "mapping": {"mapper": "global", "num_threads": int(PYCOLMAP_THREADS)},
+    }
+    sfm.main(conf, data_dir / "lund" / "images", out, image_list=REFERENCE)
+    assert json.loads((out / "summary.json").read_text())["registered"] == 8
+    return out
+
+
+def _queries(root: Path, data_dir: Path, webp: bool) -> Path:
+    """Frames 4 and 6 as queries (they are in the reference: they localize), and with
+    ``webp`` frame 5 as ``a.webp``, first in name order."""
+    qdir = copy_images(root, {"b.jpg": "lund/images/04.jpg", "c.jpg": "lund/images/06.jpg"})
+    if webp:
+        with Image.open(data_dir / "lund/images/05.jpg") as im:
+            im.save(qdir / "a.webp")
+    return qdir
+
+
+def test_an_unreadable_query_fails_alone(
+    reference: Path, data_dir: Path, tmp_path: Path, fill_rule_model: object
+) -> None:
+    qdir = _queries(tmp_path / "q", data_dir, webp=True)
+    if pycolmap.Bitmap.read(str(qdir / "a.webp"), False) is not None:
+        pytest.skip(f"pycolmap {pycolmap.__version__} reads WebP")
+    out = tmp_path / "poses.txt"
+    images = data_dir / "lund" / "images"
+    localize.main(CONF, reference / "sfm", images, qdir, out, model=fill_rule_model)
+    log = json.loads(localize.log_path(out).read_text())
+    assert log["summary"]["queries"] == 3 and log["summary"]["failed"] == ["a.webp"]
+    failed = log["queries"]["a.webp"]
+    assert failed["success"] is False and failed["fallback"] is False
+    assert ".webp images" in failed["reason"] and "JPEG or PNG" in failed["reason"]
+    assert len(failed["retrieved"]) == 8  # MegaLoc read it: only SIFT could not
+    # the queries after it were localized and their poses written
+    assert sorted(read_poses(out)) == ["b.jpg", "c.jpg"]
+    assert all(log["queries"][n]["success"] for n in ("b.jpg", "c.jpg"))
+
+    # with --fallback top1 it gets the pose of its top-1 reference image, like any failure
+    out2 = tmp_path / "top1.txt"
+    conf = {**CONF, "fallback": "top1"}
+    localize.main(conf, reference / "sfm", images, qdir, out2, model=fill_rule_model)
+    entry = json.loads(localize.log_path(out2).read_text())["queries"]["a.webp"]
+    assert entry["fallback"] is True and "a.webp" in read_poses(out2)
+
+
+class _Terminal(io.StringIO):
+    """A stderr that says it is a terminal, so that tqdm draws its bar there."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def _cli_logging(monkeypatch: pytest.MonkeyPatch, stream: io.StringIO) -> None:
+    """The CLI's own log handler (cli.common.setup_logging) on ``stream`` as stderr."""
+    monkeypatch.setattr(sys, "stderr", stream)
+    monkeypatch.setattr(logging.root, "handlers", [])
+    monkeypatch.setattr(logging.root, "level", logging.root.level)
+    monkeypatch.setenv("HF_HUB_VERBOSITY", "error")
+    common.setup_logging()
+
+
+@pytest.mark.parametrize("terminal", [False, True])
+def test_progress_and_log_lines_do_not_mix(
+    reference: Path,
+    data_dir: Path,
+    tmp_path: Path,
+    fill_rule_model: object,
+    monkeypatch: pytest.MonkeyPatch,
+    terminal: bool,
+) -> None:
+    qdir = _queries(tmp_path / "q", data_dir, webp=False)
+    stream = _Terminal() if terminal else io.StringIO()
+    _cli_logging(monkeypatch, stream)
+    out = tmp_path / "poses.txt"
+    images = data_dir / "lund" / "images"
+    localize.main(CONF, reference / "sfm", images, qdir, out, model=fill_rule_model)
+    text = stream.getvalue()
+    ours = [s for line in text.split("\n") for s in line.split("\r") if "megaloc_sfm." in s]
+    assert any("b.jpg: intrinsics from" in s for s in ours)
+    # every log line starts a line of its own, in the CLI's format (no bar in front of it)
+    assert ours and all(LOG_LINE.match(s) for s in ours), text
+    if terminal:
+        assert "localize: 100%" in text  # the bar is drawn, apart from the log lines
+    else:
+        assert "\r" not in text and "localize:" not in text  # no bar in a log file
