@@ -191,3 +191,17 @@ def synthetic_reference(tmp_path: Path) -> Path:
 def utm_name(east: float, north: float, zone: int = 33, letter: str = "U") -> str:
     """A VPR-style image name carrying UTM coordinates (``@east@north@zone@letter@lat@lon@...``)."""
     return f"@{east:.2f}@{north:.2f}@{zone}@{letter}@55.7@13.2@pano@@@@@@@.jpg"
+
+
+def frame_spans(img: np.ndarray) -> tuple[int, int, list[tuple[int, int]]]:
+    """``(top, bottom of the frames, [(x0, x1) of each frame])`` of a retrieval-row picture,
+    found from its query frame (``viz.QUERY_COLOR``)."""
+    from megaloc_sfm import viz
+
+    query = np.all(img == viz.QUERY_COLOR, axis=-1)  # the frame, and the word "query"
+    y0 = int(np.nonzero(query)[0].min())
+    x = int(np.nonzero(query[y0])[0].min())
+    y1 = y0 + int(np.argmin(query[y0:, x]))  # the frame's bottom edge
+    framed = ~np.all(img[y0 + 1] == 255, axis=-1)
+    edges = np.flatnonzero(np.diff(np.r_[0, framed.astype(int), 0]))
+    return y0, y1, list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from conftest import write_h5
+from conftest import frame_spans, write_h5
 from PIL import Image
 
 from megaloc_sfm import viz
@@ -27,17 +27,6 @@ GAP = 12  # the white margin around a row and between its tiles
 def _png(path: Path) -> np.ndarray:
     with Image.open(path) as im:
         return np.asarray(im.convert("RGB"))
-
-
-def _frame_spans(img: np.ndarray) -> tuple[int, list[tuple[int, int]]]:
-    """``(bottom of the frames, [(x0, x1) of each frame])`` from the query frame's row."""
-    query = np.all(img == viz.QUERY_COLOR, axis=-1)  # the frame, and the word "query"
-    y0 = int(np.nonzero(query)[0].min())
-    x = int(np.nonzero(query[y0])[0].min())
-    y1 = y0 + int(np.argmin(query[y0:, x]))  # the frame's bottom edge
-    framed = ~np.all(img[y0 + 1] == 255, axis=-1)
-    edges = np.flatnonzero(np.diff(np.r_[0, framed.astype(int), 0]))
-    return y1, list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
 
 
 def _thumbs(folder: Path, names: list[str]) -> dict[str, np.ndarray]:
@@ -65,7 +54,7 @@ def test_captions_fit_small_tiles(tmp_path: Path) -> None:
         # nothing runs off the picture: the margins stay white
         assert not ink[:, -(GAP - 2) :].any(), path.name
         assert not ink[-(GAP - 2) :, :].any(), path.name
-        bottom, spans = _frame_spans(img)
+        _, bottom, spans = frame_spans(img)
         assert len(spans) == 6  # the query and its top 5
         captions = ink[bottom:]
         for (a0, _), (_, b1) in itertools.pairwise(spans):

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import frame_spans
 from PIL import Image
 
 from megaloc_sfm import viz, viz_sfm
@@ -64,16 +65,9 @@ def _tiles(path: Path) -> tuple[np.ndarray, list[np.ndarray]]:
     """``(picture, [inner pixels of each framed tile])``, left to right."""
     with Image.open(path) as im:
         img = np.asarray(im.convert("RGB"))
-    query = np.all(img == viz.QUERY_COLOR, axis=-1)  # the frame, and the word "query"
-    y0 = int(np.nonzero(query)[0].min())
-    x = int(np.nonzero(query[y0])[0].min())
-    y1 = y0 + int(np.argmin(query[y0:, x]))  # the frame's bottom edge
-    framed = ~np.all(img[y0 + 1] == 255, axis=-1)
-    edges = np.flatnonzero(np.diff(np.r_[0, framed.astype(int), 0]))
+    y0, y1, spans = frame_spans(img)
     b = max(4, 80 // 30)
-    return img, [
-        img[y0 + b : y1 - b, a + b : z - b] for a, z in zip(edges[::2], edges[1::2], strict=True)
-    ]
+    return img, [img[y0 + b : y1 - b, a + b : z - b] for a, z in spans]
 
 
 def _same(inner: np.ndarray, photo: Path) -> bool:
