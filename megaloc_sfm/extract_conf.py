@@ -169,9 +169,10 @@ def _check_types(conf: Mapping[str, Any]) -> None:
 def target_size(height: int, width: int, prep: Mapping[str, Any]) -> tuple[int, int]:
     """The network input size ``(H, W)`` for an image of ``height x width``.
 
-    Both sides are multiples of 14 with at least 65 patches in all; an image
-    too small for that is enlarged with its aspect ratio kept (a portrait image
-    stays portrait).
+    Both sides are multiples of 14 with at least 65 patches in all: an elongated
+    image brought down to ``resize_max`` gets a wider short side (the long side
+    stays the one asked for); a small image is enlarged with its aspect ratio kept
+    (a portrait image stays portrait).
     """
     if prep["resize"] is not None:
         side = max(1, round(prep["resize"] / PATCH)) * PATCH
@@ -183,8 +184,15 @@ def target_size(height: int, width: int, prep: Mapping[str, Any]) -> tuple[int, 
             scale = 1.0
     hs, ws = height * scale / PATCH, width * scale / PATCH  # sides in patches
     ph, pw = max(1, round(hs)), max(1, round(ws))
+    downscaled = prep["resize_max"] is not None and (scale < 1.0 or prep["resize_force"])
+    if ph * pw < MIN_PATCHES and downscaled:
+        # an elongated image whose long side is the one asked for: grow the short side only
+        if ph <= pw:
+            ph = min(pw, math.ceil(MIN_PATCHES / pw))
+        else:
+            pw = min(ph, math.ceil(MIN_PATCHES / ph))
     if ph * pw < MIN_PATCHES:
-        # very small images: enlarge both sides by one factor, so the aspect ratio and
+        # a very small image: enlarge both sides by one factor, so the aspect ratio and
         # the orientation are kept (ceil of each side: the product reaches the minimum)
         grow = math.sqrt(MIN_PATCHES / (hs * ws))
         ph, pw = max(1, math.ceil(hs * grow)), max(1, math.ceil(ws * grow))

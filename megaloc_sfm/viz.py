@@ -299,7 +299,8 @@ def save_retrieval_rows(
     out_dir.mkdir(parents=True, exist_ok=True)
     select = range(len(query_names)) if select is None else select
     written: list[Path] = []
-    for qi in tqdm(list(select), desc="pictures", unit="query", disable=len(select) < 20):
+    shown = None if len(select) >= 20 else True  # a bar for many pictures, on a terminal
+    for qi in tqdm(list(select), desc="pictures", unit="query", disable=shown):
         row = [int(j) for j in indices[qi][:k] if int(j) >= 0]
         pos_set = None if positives is None else {int(p) for p in positives[qi]}
         written.append(

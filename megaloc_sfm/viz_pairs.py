@@ -2,9 +2,8 @@
 
 - :func:`pair_matrix` / :func:`plot_pair_matrix`: the adjacency matrix, images
   sorted by name (matplotlib, Agg backend selected inside the function);
-- :func:`save_pair_rows`: one row per sampled query of the pairs file, its
-  partners in both columns, ranked by the descriptors when given (drawn by
-  :mod:`megaloc_sfm.viz`);
+- :func:`save_pair_rows` (:mod:`megaloc_sfm.viz_pair_rows`): one row per sampled
+  query of the pairs file, ranked by the descriptors when given;
 - :func:`visualize_pairs`: both (``megaloc-pairs --visualize``).
 
 Everything here is re-exported by :mod:`megaloc_sfm.viz`.
@@ -19,8 +18,15 @@ from typing import Any
 
 import numpy as np
 
-from .errors import UserError
 from .plotting import pyplot, save_figure
+from .viz_pair_rows import (
+    PAIRS_ONLY_COLOR,
+    UNPAIRED_COLOR,
+    PairPicturesError,
+    _described,
+    pair_partners,
+    save_pair_rows,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -33,15 +39,6 @@ __all__ = [
     "save_pair_rows",
     "visualize_pairs",
 ]
-
-# frame colours, RGB, of the rows of a pairs file ranked by descriptors
-PAIRS_ONLY_COLOR: tuple[int, int, int] = (235, 140, 0)  # a partner outside the retrieved
-UNPAIRED_COLOR: tuple[int, int, int] = (210, 210, 210)  # retrieved, but not in the pairs file
-_CHUNK = 4096  # descriptors read at a time when ranking
-
-
-class PairPicturesError(UserError, ValueError):
-    """Pairs, names, images or descriptors that do not fit together."""
 
 
 def _check_names(listed: Sequence[str], given: Sequence[str], what: str) -> None:
@@ -186,174 +183,6 @@ def plot_pair_matrix(
         plt.close(fig)
 
 
-def pair_partners(pairs: Sequence[tuple[str, str]]) -> tuple[dict[str, list[str]], bool]:
-    """Each query's partners in file order, and whether the pairs are mapping pairs.
-
-    Mapping pairs (the two columns share images): every image with the images it is
-    paired with in either column (``--unique`` lists ``15 21`` and drops ``21 15``: 15
-    is still 21's partner). Query -> database pairs: each first name with its second
-    names.
-    """
-    mapping = bool({a for a, _ in pairs} & {b for _, b in pairs})
-    partners: dict[str, dict[str, None]] = {}
-    for a, b in pairs:
-        if a == b:
-            continue
-        partners.setdefault(a, {})[b] = None
-        if mapping:
-            partners.setdefault(b, {})[a] = None
-    return {q: list(v) for q, v in partners.items()}, mapping
-
-
-def _described(descriptors: str | Path | Sequence[str | Path]) -> tuple[list[Path], list[str]]:
-    """``(files, sorted names)`` of descriptor file(s)."""
-    from .io.h5 import list_names
-
-    descriptors = [descriptors] if isinstance(descriptors, str | Path) else descriptors
-    files = [Path(f) for f in descriptors]
-    return files, sorted({n for f in files for n in list_names(f)})
-
-
-def _similarities(
-    descriptors: str | Path | Sequence[str | Path], queries: Sequence[str],
-    partners: dict[str, list[str]], mapping: bool,
-) -> tuple[list[str], np.ndarray]:  # fmt: skip
-    """``(candidates, sims [Q, N])``: every name of the descriptor file(s) (but the queries
-    of query -> database pairs) scored against each query, read a chunk at a time; a
-    query's own entry is -inf. The queries and their partners must have a descriptor."""
-    from .io.h5 import read_descriptors
-
-    files, known = _described(descriptors)
-    exclude = set() if mapping else set(partners)
-    missing = sorted({n for q in queries for n in (q, *partners[q])} - set(known))
-    if missing:
-        raise PairPicturesError(
-            f"{len(missing)} image(s) of the pairs have no descriptor in "
-            f"{', '.join(map(str, files))}, e.g. {missing[0]}; give the descriptor file(s) of "
-            "every image of the pairs (queries and database)"
-        )
-    _, qv = read_descriptors(files, queries)
-    cands = [n for n in known if n not in exclude]
-    sims = np.full((len(queries), len(cands)), -np.inf, np.float32)
-    for i in range(0, len(cands), _CHUNK):
-        _, vecs = read_descriptors(files, cands[i : i + _CHUNK])
-        sims[:, i : i + len(vecs)] = qv @ vecs.T
-    where = {n: j for j, n in enumerate(cands)}
-    for qi, q in enumerate(queries):
-        if q in where:
-            sims[qi, where[q]] = -np.inf
-    return cands, sims
-
-
-def _ranked_row(
-    q: str, partners: list[str], cands: list[str], sims: np.ndarray, k: int, num: int
-) -> dict[str, Any]:
-    """The tiles of one query ranked by descriptors: its top ``k``, then (orange) up to ``k``
-    partners of the pairs file outside its top ``num``, by rank."""
-    order = [int(j) for j in np.argsort(-sims, kind="stable") if np.isfinite(sims[j])]
-    rank = {cands[j]: (r + 1, float(sims[j])) for r, j in enumerate(order)}
-    top, shown = {cands[j] for j in order[:num]}, min(k, len(order))
-    extra = sorted((p for p in partners if p not in top), key=lambda p: rank.get(p, (1 << 62,)))
-    names = [cands[j] for j in order[:k]] + extra[:k]
-    notes = ["" if n in partners else "not in pairs" for n in names[:shown]]
-    notes += ["pairs only"] * (len(names) - shown)
-    colors = {"": None, "not in pairs": UNPAIRED_COLOR, "pairs only": PAIRS_ONLY_COLOR}
-    more = (
-        f"; orange: {min(k, len(extra))} of its {len(extra)} pairs-file partner(s) outside the "
-        f"top {num} (not retrieved: sequential or other partners)"
-        if extra
-        else f"; every pairs-file partner is in the top {num}"
-    )
-    return {
-        "names": names,
-        "ranks": [rank[n][0] if n in rank else None for n in names],
-        "scores": [rank[n][1] if n in rank else None for n in names],
-        "notes": notes,
-        "colors": [colors[t] for t in notes],
-        "title": f"{q}: top {shown} of {len(order)} images by descriptor similarity (true "
-        f"ranks; grey: in the pairs file, light grey: not in it){more}",
-    }
-
-
-def save_pair_rows(
-    pairs: Sequence[tuple[str, str]] | str | Path,
-    image_dir: str | Path,
-    out_dir: str | Path,
-    descriptors: str | Path | Sequence[str | Path] | None = None,
-    num_queries: int = 8,
-    k: int = 5,
-    tile_height: int = 200,
-    *,
-    query_dir: str | Path | None = None,
-    num: int | None = None,
-) -> list[Path]:
-    """Rows of a pairs file (a list or a pairs file): ``out_dir/NNNN_<query>.png``.
-
-    Queries (:func:`pair_partners`: every image of mapping pairs, the first names
-    of query -> database pairs) are sampled evenly in name order, ``num_queries``
-    of them (``<= 0``: all). Without ``descriptors`` a row shows the first ``k``
-    partners in file order, captioned ``partner`` (a pairs file holds no rank). With
-    ``descriptors`` (h5 files of every image) a row shows the query's top ``k`` by
-    similarity among the descriptors' images (but the other queries of query ->
-    database pairs), captioned with their true rank and score, light grey when the
-    pair is not in the file; then, framed orange, up to ``k`` partners of the file
-    outside the top ``num`` (default ``k``; megaloc-pairs' ``--num``): the partners
-    that were not retrieved (``--sequential``, other sources). A title line says so.
-
-    Args:
-        query_dir: where the queries are read (default ``image_dir``, where the
-            partners are): query -> database pairs of two folders.
-    Returns:
-        the written paths, in query name order.
-    """
-    from .viz import picture_name, save_retrieval_row
-
-    if k < 1:
-        raise ValueError(f"k must be at least 1 (partners per row), got {k}")
-    if isinstance(pairs, str | Path):
-        from .io.pairs import read_pairs
-
-        pairs = read_pairs(pairs)
-    num = k if num is None else num
-    out_dir, image_dir = Path(out_dir), Path(image_dir)
-    query_dir = image_dir if query_dir is None else Path(query_dir)
-    partners, mapping = pair_partners(pairs)
-    queries = sorted(partners)
-    if num_queries > 0 and len(queries) > num_queries:
-        pick = np.linspace(0, len(queries) - 1, num_queries).round().astype(int)
-        queries = [queries[i] for i in sorted(set(pick.tolist()))]
-    if descriptors is not None:
-        cands, sims = _similarities(descriptors, queries, partners, mapping)
-    rows = []
-    for i, q in enumerate(queries):
-        if descriptors is not None:
-            row = _ranked_row(q, partners[q], cands, sims[i], k, num)
-        else:
-            names = partners[q][:k]
-            both = " (either column)" if mapping else ""
-            title = (
-                f"{q}: {len(partners[q])} partner(s) in the pairs file{both}, the first "
-                f"{len(names)} in file order; no retrieval rank (give descriptors to rank them)"
-            )
-            row = {"names": names, "ranks": [None] * len(names), "scores": None, "title": title}
-        names = row.pop("names")
-        paths = [query_dir / q] + [image_dir / n for n in names]
-        lost = [str(p) for p in paths if not p.is_file()]
-        if lost:  # before any picture is drawn
-            raise PairPicturesError(
-                f"image not found: {lost[0]}; give the folder the pairs' names are relative "
-                "to (and the queries' folder when they are elsewhere)"
-            )
-        rows.append((i, q, paths, names, row))
-    written: list[Path] = []
-    for i, q, paths, names, row in rows:
-        scores = row.pop("scores")
-        written.append(save_retrieval_row(paths[0], paths[1:], out_dir / picture_name(i, q),
-                                          scores, None, query_label=q, labels=names,
-                                          tile_height=tile_height, **row))  # fmt: skip
-    return written
-
-
 def visualize_pairs(
     pairs_path: str | Path,
     image_dir: str | Path,
@@ -364,6 +193,7 @@ def visualize_pairs(
     tile_height: int = 200,
     *,
     num: int | None = None,
+    db_descriptors: str | Path | Sequence[str | Path] | None = None,
 ) -> list[Path]:
     """Pictures of a pairs file: ``out_dir/rows/*.png`` (:func:`save_pair_rows`) and
     ``out_dir/pair_matrix.png`` (:func:`plot_pair_matrix`; with ``descriptors`` that
@@ -381,16 +211,23 @@ def visualize_pairs(
     names = None
     if descriptors is not None:
         files, names = _described(descriptors)
-        lacking = sorted({n for pair in pairs for n in pair} - set(names))
+        needed = {n for pair in pairs for n in pair}
+        if db_descriptors is not None:  # query -> database: each side in its own files
+            dfiles, dnames = _described(db_descriptors)
+            files = [*files, *dfiles]
+            needed = {a for a, _ in pairs} - set(names) | {b for _, b in pairs} - set(dnames)
+            names = None  # the matrix's database list: its descriptors, not the queries'
+        lacking = sorted(needed - set(names or ()))
         if lacking:
             logger.warning(
                 "the rows of %s are drawn unranked: %d of its images have no descriptor in %s "
                 "(e.g. %s)", pairs_path, len(lacking), ", ".join(map(str, files)), lacking[0],
             )  # fmt: skip
-            descriptors = names = None
+            descriptors = db_descriptors = names = None
     written = save_pair_rows(
-        pairs, image_dir, out_dir / "rows", descriptors, num_queries, k, tile_height, num=num
-    )
+        pairs, image_dir, out_dir / "rows", descriptors, num_queries, k, tile_height, num=num,
+        db_descriptors=db_descriptors,
+    )  # fmt: skip
     names = names if pair_partners(pairs)[1] else None  # a database list is not known
     written.append(plot_pair_matrix(pairs, out_dir / "pair_matrix.png", names=names))
     logger.info("wrote %d pictures to %s", len(written), out_dir)

@@ -196,3 +196,7 @@ def test_small_images_are_enlarged_with_their_aspect_kept() -> None:
     assert abs(th / tw - 2.0) < 0.25
     # an image big enough is not enlarged
     assert target_size(120, 160, prep) == (126, 154)
+    # an elongated image brought down to resize_max keeps that long side (a wider short one)
+    for h, w in [(2000, 20000), (10, 2000), (20000, 2000)]:
+        th, tw = target_size(h, w, get_conf("megaloc-max322")["preprocessing"])
+        assert max(th, tw) == 322 and (th // 14) * (tw // 14) >= MIN_PATCHES, (h, w, th, tw)

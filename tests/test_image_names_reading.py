@@ -91,6 +91,27 @@ def test_a_huge_image_is_refused_by_name_before_decoding(huge_png: Path) -> None
     assert tensor is None and "huge.png" in error and "Mpx" in error
 
 
+def test_the_pixel_limit_can_be_raised_or_lifted(tmp_path: Path, monkeypatch) -> None:
+    """As Pillow's: hloc's advice (Image.MAX_IMAGE_PIXELS = None) lifts it; from the command
+    line, $MEGALOC_SFM_MAX_PIXELS sets it (0: no limit)."""
+    from PIL import Image
+
+    path = tmp_path / "p.png"
+    Image.new("RGB", (100, 80)).save(path)
+    monkeypatch.delenv("MEGALOC_SFM_MAX_PIXELS", raising=False)
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 3000)  # Pillow refuses above 6000
+    with pytest.raises(ImageReadError, match=r"MEGALOC_SFM_MAX_PIXELS=N"):
+        read_image(path)
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", None)
+    assert read_image(path).shape == (80, 100, 3)
+    monkeypatch.setenv("MEGALOC_SFM_MAX_PIXELS", "5000")
+    with pytest.raises(ImageReadError, match=r"100x80 = 0\.008 Mpx, more than the 0\.005 Mpx"):
+        read_image(path)
+    monkeypatch.setenv("MEGALOC_SFM_MAX_PIXELS", "0")
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 3000)
+    assert read_image(path).shape == (80, 100, 3)
+
+
 class _Recorder(torch.nn.Module):
     """Records the network input it is given; returns one constant unit descriptor each."""
 

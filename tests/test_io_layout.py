@@ -133,3 +133,20 @@ def test_the_rank_file_records_win_over_the_merged_file(tmp_path: Path) -> None:
         "new.jpg",
         "stale.jpg",
     ]
+
+
+def test_copies_computed_in_bf16_may_differ_by_its_rounding(tmp_path: Path) -> None:
+    """Two bf16 extractions of one image differ by about 1e-3 (batch composition): one image;
+    float32 copies that far apart are two different descriptors."""
+    x = unit(2, 8, seed=5)
+    noise = np.full(8, 1e-3, np.float32)
+    files = {}
+    for name, precision, vec in (("a", "bf16", x[0]), ("b", "bf16", x[0] + noise),
+                                 ("c", "fp32", x[0]), ("d", "fp32", x[0] + noise)):  # fmt: skip
+        files[name] = write_h5(tmp_path / f"{name}.h5", {"same.jpg": vec, f"{name}.jpg": x[1]})
+        with h5py.File(files[name], "a") as fd:
+            fd.attrs["precision"], fd.attrs["dtype"] = precision, "float32"
+    assert read_descriptors([files["a"], files["b"]])[0] == ["a.jpg", "b.jpg", "same.jpg"]
+    assert len(read_descriptors([files["c"], files["b"]])[0]) == 3  # one of them bf16
+    with pytest.raises(DescriptorFileError, match="different descriptors"):
+        read_descriptors([files["c"], files["d"]])

@@ -142,3 +142,21 @@ def test_a_gsv_cities_run_resumes_with_the_sampling_it_began_with(
     capsys.readouterr()
     assert main(["--output", str(run), "--resume", "--dataset", f"gsv_cities:{gsv}"]) == 1
     assert "datasets.0.same_city True (run: False)" in capsys.readouterr().err
+
+
+def test_a_best_score_of_an_older_validation_is_not_compared(tmp_path, caplog):
+    """Validation now counts as megaloc-eval: a run's best scored the old way (R@1 100 with
+    a query that found itself) would never be beaten, and best/ would stay stale."""
+    import torch
+
+    from megaloc_sfm.train.resume import current_best
+    from megaloc_sfm.train.validate import VALIDATION_VERSION
+
+    new = {"step": 4, "value": 61.0, "metric": "R@1", "validation": VALIDATION_VERSION}
+    ckpt.save_best(torch.nn.Linear(2, 2), tmp_path, new)
+    assert ckpt.read_best(tmp_path) == new  # the version travels with best/
+    assert current_best(ckpt.read_best(tmp_path), VALIDATION_VERSION) == new
+    old = {"step": 2, "value": 100.0, "metric": "R@1"}  # written before the version existed
+    with caplog.at_level("WARNING"):
+        assert current_best(old, VALIDATION_VERSION) is None
+    assert "scored by an older validation" in caplog.text

@@ -198,11 +198,11 @@ def _visualize(args: argparse.Namespace, pairs_path: Path, descriptors: Path | N
     from ..io.pictures import clear_pictures, record_pictures
 
     clear_pictures(args.visualize)  # only the pictures an earlier run recorded
-    # the database's descriptors too: a row ranks a query's partners among them
-    files = [descriptors, *(args.db_descriptors or [])] if descriptors is not None else None
+    # a row ranks a query's partners among the database's descriptors
     written = viz.visualize_pairs(
-        pairs_path, args.images, args.visualize, descriptors=files, num=args.num
-    )
+        pairs_path, args.images, args.visualize, descriptors=descriptors, num=args.num,
+        db_descriptors=args.db_descriptors,
+    )  # fmt: skip
     record_pictures(args.visualize, written)
     logger.info("Drew %d picture(s) in %s", len(written), args.visualize)
 

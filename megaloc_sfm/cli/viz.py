@@ -42,6 +42,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="descriptor h5 file(s): retrieve among them and print scores",
     )
     rows.add_argument(
+        "--db-descriptors",
+        type=_path("--db-descriptors", "descriptor files (.h5)"),
+        nargs="+",
+        default=None,
+        help="with --pairs: the database's descriptor file(s), when --descriptors holds the "
+        "queries' only (query -> database pairs, as megaloc-pairs --db-descriptors)",
+    )
+    rows.add_argument(
         "--pairs",
         type=_path("--pairs", "a pairs file"),
         default=None,
@@ -241,8 +249,8 @@ def _matrix_names(args: argparse.Namespace) -> dict:
         else:
             names = sorted({n for f in args.descriptors for n in list_names(f)})
             where = "--descriptors " + " ".join(map(str, args.descriptors))
-        if directed:  # the database: those of the folder that are not queries
-            names = sorted(set(names) - set(out.get("query_names", firsts)))
+        if directed and args.query_images is None:  # one folder: the database is the rest
+            names = sorted(set(names) - firsts)
         _check_listed(seconds if directed else firsts | seconds, names, where)
         out["names"] = names
     return out
@@ -300,10 +308,6 @@ def _rows_from_descriptors(args: argparse.Namespace) -> list[Path]:
 def _rows(args: argparse.Namespace) -> list[Path]:
     from .. import viz
 
-    if args.pairs is None and args.descriptors is None:
-        raise VizError("megaloc-viz rows needs --descriptors and/or --pairs")
-    if args.pairs is None and (args.query_images is not None or args.num is not None):
-        raise VizError("--query-images and --num go with --pairs")
     if args.pairs is None:
         return _rows_from_descriptors(args)
     return viz.save_pair_rows(
@@ -316,6 +320,7 @@ def _rows(args: argparse.Namespace) -> list[Path]:
         tile_height=args.tile_height,
         query_dir=args.query_images,
         num=args.num,
+        db_descriptors=args.db_descriptors,
     )
 
 
@@ -324,7 +329,14 @@ def _body(args: argparse.Namespace) -> int:
 
     if args.what in ("rows", "localize"):
         _check_sizes(args)
-    if args.what == "rows":  # the folders before the output folder is made
+    if args.what == "rows":  # the arguments and folders before the output folder is touched
+        if args.pairs is None and args.descriptors is None:
+            raise VizError("megaloc-viz rows needs --descriptors and/or --pairs")
+        with_pairs = (args.query_images, args.num, args.db_descriptors)
+        if args.pairs is None and any(a is not None for a in with_pairs):
+            raise VizError("--query-images, --num and --db-descriptors go with --pairs")
+        if args.db_descriptors is not None and args.descriptors is None:
+            raise VizError("--db-descriptors goes with --descriptors (the queries' files)")
         _folder("--images", args.images)
         if args.query_images is not None:
             _folder("--query-images", args.query_images)

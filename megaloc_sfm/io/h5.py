@@ -107,7 +107,8 @@ def read_descriptors(
 
     Args:
         paths: one file or a list of files (e.g. shards); a name found in
-            several files must have the same descriptor in each (within 1e-5).
+            several files must have the same descriptor in each (see
+            :func:`_check_copies`).
         names: the names to read, in this order; None reads every name, sorted.
     Returns:
         ``(names, descriptors)`` with descriptors float32 ``[N, D]``.
@@ -149,7 +150,8 @@ def read_descriptors(
                     )
                 ds.read(h5py.h5s.ALL, h5py.h5s.ALL, out[i])
     assert out is not None
-    _check_copies(wanted, out, where, copies, key)
+    if copies:
+        _check_copies(wanted, out, where, copies, key)
     return wanted, out
 
 
@@ -159,26 +161,45 @@ def _check_copies(
     where: dict[str, Path],
     copies: dict[str, list[Path]],
     key: str,
-    atol: float = 1e-5,
 ) -> None:
     """Refuse a name whose copies in several files differ (a stale shard would win silently).
 
-    ``atol`` as megaloc-merge's default; 1e-3 more where a copy is float16.
+    Within 1e-5 (megaloc-merge's default) between float32 files; within 5e-3 where either
+    file was computed in bf16/fp16 or stored as float16 (two bf16 runs of one image
+    differ by about 1e-3). Each file is opened once.
     """
-    for i, n in enumerate(wanted):
-        if n not in copies:
-            continue
-        with _open(where[n]) as fd:
-            half = fd[n][key].dtype == np.float16
-        for f in copies[n]:
-            with _open(f) as fd:
+    index = {n: i for i, n in enumerate(wanted)}
+    by_file: dict[Path, list[str]] = {}
+    for n, files in copies.items():
+        if n in index:
+            for f in files:
+                by_file.setdefault(f, []).append(n)
+    exact: dict[Path, bool] = {}
+
+    def is_exact(f: Path, name: str) -> bool:
+        """Computed in fp32 and stored as float32 (another tool's file: by ``name``'s dtype)."""
+        if f not in exact:
+            attrs = read_attrs(f)
+            dtype = attrs.get("dtype")
+            if dtype is None:
+                with _open(f) as fd:
+                    dtype = str(fd[name][key].dtype)
+            exact[f] = attrs.get("precision", "fp32") == "fp32" and dtype != "float16"
+        return exact[f]
+
+    for f, names in by_file.items():
+        with _open(f) as fd:
+            for n in names:
                 other = fd[n][key][()]
-            tol = atol + (1e-3 if half or other.dtype == np.float16 else 0.0)
-            if other.shape != out[i].shape or not np.allclose(other, out[i], rtol=0, atol=tol):
-                raise DescriptorFileError(
-                    f"{n!r} is in {where[n]} and {f} with different descriptors; give only "
-                    "one of them (megaloc-merge joins files and names every such conflict)"
-                )
+                both = is_exact(f, n) and is_exact(where[n], n) and other.dtype != np.float16
+                row = out[index[n]]
+                if other.shape != row.shape or not np.allclose(
+                    other, row, rtol=0, atol=1e-5 if both else 5e-3
+                ):
+                    raise DescriptorFileError(
+                        f"{n!r} is in {where[n]} and {f} with different descriptors; give only "
+                        "one of them (megaloc-merge joins files and names every such conflict)"
+                    )
 
 
 def _shape_message(

@@ -19,9 +19,32 @@ import numpy as np
 
 from ..errors import UserError
 
-#: the most pixels :func:`read_image` decodes: Pillow's decompression-bomb limit (twice its
-#: default ``Image.MAX_IMAGE_PIXELS``), about 179 Mpx, 2.9 GB while decoded and preprocessed
+#: the most pixels :func:`read_image` decodes by default: Pillow's decompression-bomb limit
+#: (twice its default ``Image.MAX_IMAGE_PIXELS``), about 179 Mpx, 2.9 GB while decoded and
+#: preprocessed. See :func:`max_pixels` for how to raise or lift it.
 MAX_PIXELS = 2 * 89_478_485
+ENV_MAX_PIXELS = "MEGALOC_SFM_MAX_PIXELS"
+
+
+def max_pixels() -> int | None:
+    """The most pixels decoded (None: no limit): ``$MEGALOC_SFM_MAX_PIXELS`` when set (0: no
+    limit), else twice Pillow's ``Image.MAX_IMAGE_PIXELS`` (its own error limit), so that
+    hloc's advice, ``Image.MAX_IMAGE_PIXELS = None``, lifts it here too."""
+    import os
+
+    from PIL import Image
+
+    env = os.environ.get(ENV_MAX_PIXELS, "").strip()
+    if env:
+        try:
+            value = int(float(env))
+        except ValueError:
+            raise UserError(
+                f"${ENV_MAX_PIXELS} must be a number of pixels (0: no limit), not {env!r}"
+            ) from None
+        return None if value <= 0 else value
+    limit = Image.MAX_IMAGE_PIXELS
+    return None if limit is None else 2 * int(limit)
 
 
 class ImageReadError(UserError, OSError):
@@ -84,12 +107,14 @@ def open_header(path: str | Path) -> Iterator[Any]:
 
 
 def _too_large(path: Path, width: int, height: int) -> ImageReadError | None:
-    if width * height <= MAX_PIXELS:
+    limit = max_pixels()
+    if limit is None or width * height <= limit:
         return None
     return ImageReadError(
-        f"cannot read image {path}: it has {width}x{height} = {width * height / 1e6:.0f} Mpx, "
-        f"more than the {MAX_PIXELS / 1e6:.0f} Mpx that are decoded (megaloc_sfm.io.images."
-        "MAX_PIXELS); downscale a copy (e.g. magick IN -resize 50% OUT) or leave it out"
+        f"cannot read image {path}: it has {width}x{height} = {width * height / 1e6:.3g} Mpx, "
+        f"more than the {limit / 1e6:.3g} Mpx that are decoded (MAX_PIXELS; about 16 bytes a "
+        f"pixel while read); downscale a copy (e.g. magick IN -resize 50% OUT), leave it out, "
+        f"or raise the limit: {ENV_MAX_PIXELS}=N (0: none)"
     )
 
 
@@ -141,7 +166,7 @@ def read_image(path: str | Path, *, exif_orientation: bool = True) -> np.ndarray
 
     Decoded with Pillow (which refuses truncated files); files Pillow cannot
     identify (e.g. some 16-bit-per-channel TIFFs) are tried with OpenCV. Images
-    of more than :data:`MAX_PIXELS` pixels are refused (ImageReadError, so a
+    of more than :func:`max_pixels` pixels are refused (ImageReadError, so a
     stage reports and skips them as it does corrupt files).
 
     Returns:

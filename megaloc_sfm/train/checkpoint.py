@@ -293,9 +293,12 @@ def read_best(output: Path) -> dict[str, Any] | None:
     """The record of ``best/model.safetensors`` (step, metric, value) or None."""
     meta = model_metadata(output / BEST_DIR / MODEL_FILE)
     try:
-        return {"step": int(meta["step"]), "value": float(meta["value"]), "metric": meta["metric"]}
+        best = {"step": int(meta["step"]), "value": float(meta["value"]), "metric": meta["metric"]}
+        if "validation" in meta:  # the version of the validation that scored it
+            best["validation"] = int(meta["validation"])
     except (KeyError, ValueError):
         return None
+    return best
 
 
 def log_metrics(output: Path, record: dict[str, Any]) -> None:

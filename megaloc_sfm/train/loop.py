@@ -40,7 +40,7 @@ from .options import (  # noqa: F401 - re-exported: the stage's options live in 
     lr_factor,
     normalise,
 )
-from .resume import check_world_size, full_dataset
+from .resume import check_world_size, current_best, full_dataset
 
 logger = logging.getLogger(__name__)
 
@@ -116,7 +116,7 @@ def main(
     from .init_weights import load_dinov2_init
     from .resume import resume_conf
     from .trainable import set_dropout, set_trainable
-    from .validate import ValidationSet
+    from .validate import VALIDATION_VERSION, ValidationSet
 
     require_train_extras()
     output = Path(output)
@@ -149,6 +149,7 @@ def main(
         state = state or ckpt.read_state(output)
         step = state["step"]
         best = ckpt.read_best(output) or state.get("best")
+        best = current_best(best, VALIDATION_VERSION)
         if tc["iterations"] < step:
             raise ckpt.RunFolderError(
                 f"--iterations / train.iterations {tc['iterations']} is below the {step} "
@@ -363,7 +364,10 @@ class _Run:
             for k, v in recalls.items():
                 writer.add_scalar(f"val/{k}", v, step)
         if best is None or recalls[metric] > best["value"]:
-            best = {"step": step, "value": recalls[metric], "metric": metric}
+            from .validate import VALIDATION_VERSION
+
+            best = {"step": step, "value": recalls[metric], "metric": metric,
+                    "validation": VALIDATION_VERSION}  # fmt: skip
             ckpt.save_best(self.model, self.output, best)
             ckpt.log_metrics(self.output, {"step": step, "best": best})
         return best

@@ -184,6 +184,19 @@ def resume_conf(output: Path, user: dict[str, Any]) -> tuple[dict[str, Any], dic
     return saved, changes
 
 
+def current_best(best: dict[str, Any] | None, version: int) -> dict[str, Any] | None:
+    """A resumed run's best validation score, or None when an older validation (another
+    ``version``: other preprocessing, a query counted in its own ranking) scored it."""
+    if best is None or best.get("validation") == version:
+        return best
+    logger.warning(
+        "the run's best %s (%.2f at iteration %s) was scored by an older validation: the "
+        "next validation scores best/ anew", best.get("metric"), best.get("value", float("nan")),
+        best.get("step"),
+    )  # fmt: skip
+    return None
+
+
 def check_world_size(state: dict[str, Any], world_size: int, output: Path) -> None:
     """Refuse resuming with another number of processes (it changes the images drawn)."""
     saved = state.get("world_size")

@@ -23,6 +23,9 @@ from ..recall import first_positive_rank, recall_from_ranks
 from ..retrieval import topk
 
 RECALL_NS = (1, 5, 10)  # the recalls computed; val.metric picks one of them
+#: how recall is computed here; 2: as megaloc-eval (its preprocessing, fp32, a query's own
+#: file left out). A run's best score of another version is not compared with new ones.
+VALIDATION_VERSION = 2
 
 default_conf: dict[str, Any] = {
     "root": None,  # folder holding the three below; None disables validation
