@@ -20,57 +20,12 @@ import torch.nn.functional as F
 from .config import ConfigError, merge_conf
 from .devices import check_device_name
 from .extract_env import PRECISIONS
+from .extract_presets import _max, _square, confs, default_conf
 from .models import MODELS
 from .models.megaloc import IMAGENET_MEAN, IMAGENET_STD, PATCH
 
 MIN_PATCHES = 65  # SALAD's minimum (the model raises ValueError below it)
 MIN_SIDE = 9 * PATCH  # 126: the smallest square side (9x9 = 81 patches) and long side accepted
-
-default_conf: dict[str, Any] = {
-    "output": "global-feats-megaloc",
-    "model": {"name": "megaloc"},
-    "preprocessing": {
-        "resize": 322,  # square side; None to keep the aspect ratio
-        "resize_max": None,  # long side (hloc's resize_max), with resize None
-        "resize_force": False,  # also enlarge images smaller than resize_max
-        "interpolation": "bilinear",
-        "antialias": True,
-        "exif_orientation": True,
-    },
-    "batch_size": 8,
-    "num_workers": 2,
-    "device": "auto",
-    "precision": "fp32",
-    "as_half": False,
-    "fold_every": 2048,
-}
-
-
-def _square(n: int) -> dict[str, Any]:
-    return merge_conf(
-        default_conf, {"output": f"global-feats-megaloc-{n}", "preprocessing": {"resize": n}}
-    )
-
-
-def _max(n: int) -> dict[str, Any]:
-    return merge_conf(
-        default_conf,
-        {
-            "output": f"global-feats-megaloc-max{n}",
-            "preprocessing": {"resize": None, "resize_max": n},
-        },
-    )
-
-
-confs: dict[str, dict[str, Any]] = {
-    "megaloc": copy.deepcopy(default_conf),
-    "megaloc-224": _square(224),
-    "megaloc-168": _square(168),
-    "megaloc-max224": _max(224),
-    "megaloc-max322": _max(322),
-    "megaloc-max512": _max(512),
-    "megaloc-max1024": _max(1024),
-}
 
 
 def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:

@@ -14,9 +14,8 @@ import torch
 from .devices import exact_fp32
 from .devices import pick_device as pick_device  # re-exported: extract.pick_device
 from .errors import UserError
+from .extract_presets import PRECISIONS as PRECISIONS  # re-exported
 from .models.megaloc import DESCRIPTOR_DIM
-
-PRECISIONS = ("fp32", "bf16", "fp16")
 
 
 class ExtractError(UserError, RuntimeError):

@@ -236,3 +236,15 @@ def test_pycolmap_older_than_4_is_refused_in_one_line(version, ok):
     else:
         with pytest.raises(PycolmapVersionError, match=r"need pycolmap >= 4\.0, found 3\.13\.0"):
             check_pycolmap_version(version)
+
+
+@pytest.mark.parametrize(
+    "module", ["extract", "merge", "pairs", "sfm", "localize", "train", "evaluate", "viz"]
+)
+def test_help_loads_no_torch(module: str) -> None:
+    """`megaloc-X --help` answers at once: building the parser imports no torch (1.5 s)."""
+    code = (
+        f"import sys; from megaloc_sfm.cli.{module} import build_parser; build_parser()\n"
+        "assert 'torch' not in sys.modules, 'torch imported'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

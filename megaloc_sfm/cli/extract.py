@@ -13,7 +13,7 @@ logger = logging.getLogger(__name__)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ..extract import PRECISIONS, confs
+    from ..extract_presets import PRECISIONS, confs  # torch-free: --help is quick
 
     p = argparse.ArgumentParser(
         prog="megaloc-extract",

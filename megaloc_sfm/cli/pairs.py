@@ -11,7 +11,6 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
-from .. import pairs as stage
 from ..config import ConfigError, parse_dotlist
 from ..errors import UserError
 from .common import add_common_args, add_set_arg, nonempty, run
@@ -154,7 +153,9 @@ def _pairs_conf(args: argparse.Namespace) -> dict:
     sets = parse_dotlist(args.set)
     conf.update(sets)
     try:
-        return stage.get_conf(conf)
+        from ..pairs_conf import get_conf
+
+        return get_conf(conf)
     except ConfigError as err:  # name what the user typed, not the conf key
         msg = str(err).replace("unknown option 'conf.", "unknown option '")
         for key in sorted(conf, key=len, reverse=True):
@@ -233,6 +234,8 @@ def body(args: argparse.Namespace) -> int:
 
         # the pictures are rows/*.png and pair_matrix.png: other files cannot be drawn over
         check_no_foreign_pictures(args.visualize, "--visualize", ["rows", "pair_matrix.png"])
+    from .. import pairs as stage  # torch: not needed for --help
+
     report = stage.run(
         conf, args.descriptors, args.output, overwrite=args.overwrite, image_dir=args.images,
         image_list=args.image_list, extract_conf=preset, weights=args.weights, labels=_LABELS,
