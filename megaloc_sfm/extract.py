@@ -63,6 +63,7 @@ from .extract_io import (
 from .extract_plan import fold_left_journal, foreign_entries, pending, plan
 from .io.h5 import list_names, read_attrs, read_fingerprints
 from .io.images import ImageReadError, list_images, read_image
+from .io.pixels import max_pixels
 from .progress import Progress
 
 __all__ = [
@@ -158,6 +159,7 @@ def run(
     """
     conf = get_conf(conf)
     check_output(output)
+    max_pixels()  # a bad $MEGALOC_SFM_MAX_PIXELS is refused here, not in a worker
     image_dir, output = Path(image_dir), Path(output)
     names = list_images(image_dir, image_list)  # refuses whitespace names before any work
     rank, world, local = shard_from_env() if shard is None else (shard[0], shard[1], shard[0])

@@ -24,6 +24,9 @@ class Retrieval:
     db_names: list[str]
     scores: np.ndarray
     indices: np.ndarray
+    #: queries and database are photos of two folders whose names may repeat each other's
+    #: (``a.jpg`` of one is not ``a.jpg`` of the other): no self-exclusion, no unique default
+    two_sets: bool = False
 
 
 def names_only(queries: Sequence[str], db: Sequence[str] | None = None) -> Retrieval:
@@ -65,7 +68,7 @@ def build_pairs(ret: Retrieval, conf: Mapping[str, Any]) -> list[tuple[str, str]
         pairs.extend((q, b) for b in db[row[row >= 0]])
     unique = conf["unique"]
     if unique is None:
-        unique = set(ret.query_names) == set(ret.db_names)
+        unique = not ret.two_sets and set(ret.query_names) == set(ret.db_names)
     if unique:
         pairs = unique_pairs(pairs)
     window = int(conf["sequential"])

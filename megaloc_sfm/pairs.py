@@ -29,7 +29,7 @@ from .io.pairs import check_pair_names, write_pairs
 from .pair_lists import Retrieval, build_pairs, names_only, sequential_pairs, unique_pairs
 from .pairs_conf import PairsError, confs, default_conf, get_conf, output_name
 from .pairs_paths import check_output, labels_for, resolve_descriptors, resolve_output
-from .pairs_select import check_same_model, model_names, paths_of, select_names
+from .pairs_select import check_same_model, model_names, paths_of, select_names, two_photo_sets
 from .retrieval import TopkStats, topk
 
 __all__ = [
@@ -150,7 +150,11 @@ def retrieve(
             )
 
     num = int(conf["num"])
-    exclude = torch.tensor([dpos.get(n, -1) for n in queries], dtype=torch.long)
+    two_sets = db_descriptors is not None and two_photo_sets(qfiles, dfiles)
+    if two_sets:
+        logger.info("queries and database are photos of two folders (their files' image_root)")
+    # a query is its database namesake, unless they are photos of two folders
+    exclude = torch.tensor([-1 if two_sets else dpos.get(n, -1) for n in queries])
     # a query in the database cannot pair with itself: at most N_db - 1
     # partners; a query outside it can get all N_db (those rows are -1-padded)
     inside = int((exclude >= 0).sum())
@@ -188,7 +192,7 @@ def retrieve(
         )  # fmt: skip
         if stats.recomputed:
             logger.info("bf16: %d query(s) recomputed in float32", stats.recomputed)
-    return Retrieval(list(queries), list(db), scores.numpy(), idx.numpy())
+    return Retrieval(list(queries), list(db), scores.numpy(), idx.numpy(), two_sets)
 
 
 @dataclass

@@ -60,12 +60,14 @@ def _described(descriptors: str | Path | Sequence[str | Path]) -> tuple[list[Pat
 def _similarities(
     descriptors: str | Path | Sequence[str | Path], queries: Sequence[str],
     partners: dict[str, list[str]], mapping: bool,
-    db_descriptors: str | Path | Sequence[str | Path] | None = None,
+    db_descriptors: str | Path | Sequence[str | Path] | None = None, two_folders: bool = False,
 ) -> tuple[list[str], np.ndarray]:  # fmt: skip
     """``(candidates, sims [Q, N])``: every name of the database descriptor file(s)
     (``db_descriptors``; default ``descriptors`` but the queries of query -> database
     pairs) scored against each query, read a chunk at a time; a query's own entry of a
-    shared file is -inf. The queries and their partners must have a descriptor."""
+    shared file is -inf (not when the queries are photos of another folder:
+    ``two_folders``, or files recording other ``image_root``s). The queries and their
+    partners must have a descriptor."""
     from .io.h5 import read_descriptors
 
     files, known = _described(descriptors)
@@ -80,13 +82,17 @@ def _similarities(
             "the descriptor file(s) of every image of the pairs (queries and database)"
         )
     _, qv = read_descriptors(files, queries)
-    files, known = dfiles, dknown
+    files_q, files, known = files, dfiles, dknown
     cands = [n for n in known if n not in exclude]
     sims = np.full((len(queries), len(cands)), -np.inf, np.float32)
     for i in range(0, len(cands), _CHUNK):
         _, vecs = read_descriptors(files, cands[i : i + _CHUNK])
         sims[:, i : i + len(vecs)] = qv @ vecs.T
-    where = {n: j for j, n in enumerate(cands)} if db_descriptors is None else {}
+    # a query is never its own candidate, unless the two sides are photos of two folders
+    from .pairs_select import two_photo_sets
+
+    two_sets = two_folders or (db_descriptors is not None and two_photo_sets(files_q, dfiles))
+    where = {} if two_sets else {n: j for j, n in enumerate(cands)}
     for qi, q in enumerate(queries):
         if q in where:
             sims[qi, where[q]] = -np.inf
@@ -101,7 +107,9 @@ def _ranked_row(
     order = [int(j) for j in np.argsort(-sims, kind="stable") if np.isfinite(sims[j])]
     rank = {cands[j]: (r + 1, float(sims[j])) for r, j in enumerate(order)}
     top, shown = {cands[j] for j in order[:num]}, min(k, len(order))
-    extra = sorted((p for p in partners if p not in top), key=lambda p: rank.get(p, (1 << 62,)))
+    first = {cands[j] for j in order[:k]}  # drawn already: not again in orange
+    extra = sorted((p for p in partners if p not in top and p not in first),
+                   key=lambda p: rank.get(p, (1 << 62,)))  # fmt: skip
     names = [cands[j] for j in order[:k]] + extra[:k]
     notes = ["" if n in partners else "not in pairs" for n in names[:shown]]
     notes += ["pairs only"] * (len(names) - shown)
@@ -176,7 +184,17 @@ def save_pair_rows(
         pick = np.linspace(0, len(queries) - 1, num_queries).round().astype(int)
         queries = [queries[i] for i in sorted(set(pick.tolist()))]
     if descriptors is not None:
-        cands, sims = _similarities(descriptors, queries, partners, mapping, db_descriptors)
+        two_folders = query_dir.resolve() != image_dir.resolve()
+        repeated = set(partners) & {n for ps in partners.values() for n in ps}
+        if two_folders and db_descriptors is None and repeated:
+            raise PairPicturesError(
+                f"queries and database images of the pairs share names ({sorted(repeated)[0]}"
+                ", ...): one descriptor file cannot hold both; give the database's descriptors "
+                "apart (--db-descriptors)"
+            )
+        cands, sims = _similarities(
+            descriptors, queries, partners, mapping, db_descriptors, two_folders
+        )
     rows = []
     for i, q in enumerate(queries):
         if descriptors is not None:

@@ -220,6 +220,26 @@ _LABELS = {
 }
 
 
+def _one_folder(images: Path, db_files: Sequence[Path]) -> None:
+    """Refuse --visualize of a database described from another folder than --images: the
+    pictures are drawn from --images alone (megaloc-viz rows --query-images draws those)."""
+    import os
+
+    from ..io.h5 import read_attrs
+
+    roots = set()
+    for f in db_files:
+        if Path(f).is_file():
+            roots.add(read_attrs(f).get("image_root") or "")
+    other = sorted(r for r in roots if r and os.path.realpath(r) != os.path.realpath(images))
+    if other:
+        raise UserError(
+            f"--visualize draws from --images {images}, but --db-descriptors describe the "
+            f"photos of {other[0]}: draw these pairs with megaloc-viz rows --images {other[0]} "
+            f"--query-images {images} --pairs PAIRS --descriptors Q.h5 --db-descriptors DB.h5"
+        )
+
+
 def body(args: argparse.Namespace) -> int:
     if args.visualize is not None:
         if args.images is None:
@@ -227,6 +247,8 @@ def body(args: argparse.Namespace) -> int:
         from ..io.pictures import check_picture_folder
 
         check_picture_folder(args.visualize, [args.images], "--visualize")
+        if args.db_descriptors:
+            _one_folder(args.images, args.db_descriptors)
     conf = _pairs_conf(args)
     preset = _preset(args)
     if args.visualize is not None and not args.overwrite:

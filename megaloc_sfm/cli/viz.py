@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.pairs import read_pairs
 from .common import add_common_args, nonempty, run
 
 
@@ -230,7 +231,6 @@ def _matrix_names(args: argparse.Namespace) -> dict:
     checked against the pairs (a name of the pairs missing there is refused)."""
     from ..io.h5 import list_names
     from ..io.images import list_images
-    from ..io.pairs import read_pairs
 
     if args.images is not None and args.descriptors is not None:
         raise VizError("give --images or --descriptors for the matrix's names, not both")
@@ -332,11 +332,19 @@ def _body(args: argparse.Namespace) -> int:
     if args.what == "rows":  # the arguments and folders before the output folder is touched
         if args.pairs is None and args.descriptors is None:
             raise VizError("megaloc-viz rows needs --descriptors and/or --pairs")
-        with_pairs = (args.query_images, args.num, args.db_descriptors)
-        if args.pairs is None and any(a is not None for a in with_pairs):
+        if args.pairs is None and (args.query_images, args.num, args.db_descriptors) != (None,) * 3:
             raise VizError("--query-images, --num and --db-descriptors go with --pairs")
         if args.db_descriptors is not None and args.descriptors is None:
             raise VizError("--db-descriptors goes with --descriptors (the queries' files)")
+        given = {"--pairs": [args.pairs] if args.pairs else [], "--descriptors": args.descriptors,
+                 "--db-descriptors": args.db_descriptors}  # fmt: skip
+        for option, f in [(o, f) for o, fs in given.items() for f in fs or ()]:
+            if not f.is_file():  # before any old picture is removed
+                raise VizError(f"{option} {f}: file not found")
+        if args.query_images is not None and args.descriptors and not args.db_descriptors:
+            firsts, seconds = zip(*read_pairs(args.pairs), strict=True)
+            if set(firsts) & set(seconds):
+                raise VizError("queries and database share names: give --db-descriptors too")
         _folder("--images", args.images)
         if args.query_images is not None:
             _folder("--query-images", args.query_images)

@@ -184,7 +184,9 @@ def _check_copies(
             if dtype is None:
                 with _open(f) as fd:
                     dtype = str(fd[name][key].dtype)
-            exact[f] = attrs.get("precision", "fp32") == "fp32" and dtype != "float16"
+            # merged or appended files list several values: "float16,float32", "bf16,fp32"
+            precisions = str(attrs.get("precision") or "fp32").split(",")
+            exact[f] = set(precisions) == {"fp32"} and "float16" not in str(dtype).split(",")
         return exact[f]
 
     for f, names in by_file.items():

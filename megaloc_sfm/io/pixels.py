@@ -38,12 +38,15 @@ def max_pixels() -> int | None:
     if env:
         try:
             value = int(float(env))
-        except ValueError:
+            if value < 0:
+                raise ValueError
+        except (ValueError, OverflowError):
             raise UserError(
-                f"${ENV_MAX_PIXELS} must be a number of pixels (0: no limit), not {env!r}"
+                f"${ENV_MAX_PIXELS} must be a number of pixels >= 0 (0: no limit), not {env!r}"
             ) from None
         return None if value <= 0 else value
-    limit = Image.MAX_IMAGE_PIXELS
+    with _HEADER_LOCK:  # open_header lifts Pillow's limit for a moment, under this lock
+        limit = Image.MAX_IMAGE_PIXELS
     return None if limit is None else 2 * int(limit)
 
 
