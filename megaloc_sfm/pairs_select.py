@@ -119,22 +119,22 @@ def paths_of(p: str | Path | Sequence[str | Path]) -> list[Path]:
     return [Path(p)] if isinstance(p, str | Path) else [Path(x) for x in p]
 
 
+def image_roots(files: Sequence[Path]) -> list[str | None]:
+    """The image folder each descriptor file records (``image_root``, resolved), None where
+    it records none (hloc's files)."""
+    import os
+
+    roots = [read_attrs(f).get("image_root") for f in files]
+    return [os.path.realpath(str(r)) if r else None for r in roots]
+
+
 def two_photo_sets(qfiles: Sequence[Path], dfiles: Sequence[Path]) -> bool:
     """Whether query and database descriptor files describe two folders of photos (every file
     records its ``image_root``, and the two sides share none): their names may then repeat
     each other's and mean other photos. Files without the attribute (hloc's) are one set."""
     import os
 
-    def roots(files: Sequence[Path]) -> set[str] | None:
-        found = set()
-        for f in files:
-            root = read_attrs(f).get("image_root")
-            if not root:
-                return None
-            found.add(os.path.realpath(str(root)))
-        return found
-
     if {os.path.realpath(f) for f in qfiles} & {os.path.realpath(f) for f in dfiles}:
         return False
-    q, d = roots(qfiles), roots(dfiles)
-    return q is not None and d is not None and not (q & d)
+    q, d = image_roots(qfiles), image_roots(dfiles)
+    return None not in q and None not in d and not (set(q) & set(d))

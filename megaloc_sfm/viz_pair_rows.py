@@ -69,29 +69,27 @@ def _similarities(
     ``two_folders``, or files recording other ``image_root``s). The queries and their
     partners must have a descriptor."""
     from .io.h5 import read_descriptors
+    from .pairs_select import two_photo_sets
 
-    files, known = _described(descriptors)
-    dfiles, dknown = (files, known) if db_descriptors is None else _described(db_descriptors)
+    qfiles, qknown = _described(descriptors)
+    dfiles, dknown = (qfiles, qknown) if db_descriptors is None else _described(db_descriptors)
     exclude = set() if mapping or db_descriptors is not None else set(partners)
-    missing = sorted({q for q in queries} - set(known))
+    missing = sorted(set(queries) - set(qknown))
     missing += sorted({n for q in queries for n in partners[q]} - set(dknown))
     if missing:
         raise PairPicturesError(
             f"{len(missing)} image(s) of the pairs have no descriptor in "
-            f"{', '.join(map(str, dict.fromkeys([*files, *dfiles])))}, e.g. {missing[0]}; give "
+            f"{', '.join(map(str, dict.fromkeys([*qfiles, *dfiles])))}, e.g. {missing[0]}; give "
             "the descriptor file(s) of every image of the pairs (queries and database)"
         )
-    _, qv = read_descriptors(files, queries)
-    files_q, files, known = files, dfiles, dknown
-    cands = [n for n in known if n not in exclude]
+    _, qv = read_descriptors(qfiles, queries)
+    cands = [n for n in dknown if n not in exclude]
     sims = np.full((len(queries), len(cands)), -np.inf, np.float32)
     for i in range(0, len(cands), _CHUNK):
-        _, vecs = read_descriptors(files, cands[i : i + _CHUNK])
+        _, vecs = read_descriptors(dfiles, cands[i : i + _CHUNK])
         sims[:, i : i + len(vecs)] = qv @ vecs.T
     # a query is never its own candidate, unless the two sides are photos of two folders
-    from .pairs_select import two_photo_sets
-
-    two_sets = two_folders or (db_descriptors is not None and two_photo_sets(files_q, dfiles))
+    two_sets = two_folders or (db_descriptors is not None and two_photo_sets(qfiles, dfiles))
     where = {} if two_sets else {n: j for j, n in enumerate(cands)}
     for qi, q in enumerate(queries):
         if q in where:

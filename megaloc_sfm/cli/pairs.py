@@ -225,13 +225,10 @@ def _one_folder(images: Path, db_files: Sequence[Path]) -> None:
     pictures are drawn from --images alone (megaloc-viz rows --query-images draws those)."""
     import os
 
-    from ..io.h5 import read_attrs
+    from ..pairs_select import image_roots
 
-    roots = set()
-    for f in db_files:
-        if Path(f).is_file():
-            roots.add(read_attrs(f).get("image_root") or "")
-    other = sorted(r for r in roots if r and os.path.realpath(r) != os.path.realpath(images))
+    roots = image_roots([Path(f) for f in db_files if Path(f).is_file()])
+    other = sorted({r for r in roots if r and r != os.path.realpath(images)})
     if other:
         raise UserError(
             f"--visualize draws from --images {images}, but --db-descriptors describe the "

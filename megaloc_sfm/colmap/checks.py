@@ -149,3 +149,16 @@ def writable_file(path: Path, option: str) -> None:
     found = _file_in_the_way(path.parent)
     if found is not None:
         raise UserError(f"{option} {path}: {found} is a file, not a folder")
+
+
+@contextlib.contextmanager
+def read_only_database(path: str | Path) -> Iterator[Any]:
+    """An ``sqlite3`` connection to a COLMAP database that cannot write to it (pycolmap's
+    own would add its schema to any file it is given); closed after the block."""
+    import sqlite3
+
+    con = sqlite3.connect(Path(path).absolute().as_uri() + "?mode=ro", uri=True)
+    try:
+        yield con
+    finally:
+        con.close()

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import UserError
+from .checks import read_only_database
 
 logger = logging.getLogger(__name__)
 
@@ -152,12 +153,9 @@ def check_reference_database(path: Path, names: Sequence[str]) -> None:
     if head != b"SQLite format 3\x00":
         raise LocalizationError(f"{path} is not a COLMAP database (not an SQLite file); {advice}")
     try:
-        con = sqlite3.connect(Path(path).absolute().as_uri() + "?mode=ro", uri=True)
-        try:
+        with read_only_database(path) as con:
             stored = {row[0] for row in con.execute("SELECT name FROM images")}
             con.execute("SELECT image_id FROM keypoints LIMIT 1").fetchall()
-        finally:
-            con.close()
     except sqlite3.Error as err:
         raise LocalizationError(f"{path} is not a COLMAP database ({err}); {advice}") from None
     missing = sorted(set(names) - stored)

@@ -118,14 +118,13 @@ def _long_side(database: Path) -> int | None:
     """The long side of the largest camera in ``database``, px (None: not known)."""
     import sqlite3
 
+    from .checks import read_only_database
+
     if not database.is_file():
         return None
     try:
-        con = sqlite3.connect(database.absolute().as_uri() + "?mode=ro", uri=True)
-        try:
+        with read_only_database(database) as con:
             row = con.execute("SELECT MAX(MAX(width, height)) FROM cameras").fetchone()
-        finally:
-            con.close()
     except sqlite3.Error:
         return None
     return int(row[0]) if row and row[0] is not None else None
