@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -18,6 +19,39 @@ PYCOLMAP_THREADS = os.environ.get("MEGALOC_TEST_THREADS", "2")
 """pycolmap threads in the reconstruction tests; COLMAP's results vary with the thread count
 and from run to run with several threads, so the stress check (benchmarks/stress_sfm_tests.sh)
 reruns them with other values."""
+
+
+_DISK_KEY = pytest.StashKey[str]()
+DISK_NEEDED_GB = 8
+"""Free space the suite needs under its temporary folder at its peak (measured: 7.4 GB, the
+session's checkpoints and the largest training test; each passing test's folder goes at its end)."""
+
+
+def _disk_line(config: pytest.Config) -> str:
+    """How much space the temporary folder has, with a warning when it is short."""
+    tmp = Path(os.environ.get("PYTEST_DEBUG_TEMPROOT") or tempfile.gettempdir())
+    if config.option.basetemp:
+        tmp = Path(config.option.basetemp).resolve().parent
+    free = shutil.disk_usage(tmp if tmp.exists() else Path.cwd()).free / 1e9
+    line = f"temporary folder {tmp}: {free:.1f} GB free"
+    if free < DISK_NEEDED_GB:
+        line += (
+            f"; WARNING: the suite needs about {DISK_NEEDED_GB} GB there (full-size checkpoints), "
+            "so tests may fail with 'no space left': free some space or pass --basetemp DIR"
+        )
+    return line
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    config.stash[_DISK_KEY] = line = _disk_line(config)
+    return line
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    """Repeat a short-space warning after the results (``-q`` hides the header)."""
+    line = config.stash.get(_DISK_KEY, None) or _disk_line(config)
+    if "WARNING" in line:
+        terminalreporter.write_line(line, yellow=True)
 
 
 @pytest.fixture(scope="session", autouse=True)

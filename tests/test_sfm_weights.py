@@ -40,8 +40,9 @@ def small_images(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def other_weights(fill_rule_weights: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A copy of the fill-rule checkpoint with the first float32 value of one tensor changed."""
+def other_weights(fill_rule_weights: Path, tmp_path_factory: pytest.TempPathFactory):
+    """A copy of the fill-rule checkpoint with the first float32 value of one tensor changed
+    (~915 MB, removed when the module's tests are done)."""
     path = tmp_path_factory.mktemp("other_weights") / "other.safetensors"
     shutil.copyfile(fill_rule_weights, path)
     with open(path, "r+b") as f:
@@ -52,7 +53,8 @@ def other_weights(fill_rule_weights: Path, tmp_path_factory: pytest.TempPathFact
         (value,) = struct.unpack("<f", f.read(4))
         f.seek(-4, 1)
         f.write(struct.pack("<f", value + 1.0))
-    return path
+    yield path
+    shutil.rmtree(path.parent, ignore_errors=True)
 
 
 def _sfm_conf(preset: str = "megaloc-168") -> dict:

@@ -3,6 +3,7 @@ DINOv2's own checkpoint names, SALAD and the linear layer initialised anew from 
 
 from __future__ import annotations
 
+import shutil
 import urllib.error
 from pathlib import Path
 
@@ -18,8 +19,9 @@ from megaloc_sfm.weights import WeightsError
 
 
 @pytest.fixture(scope="module")
-def dinov2_file(tmp_path_factory, fill_rule_model) -> Path:
-    """A checkpoint under DINOv2's names (no ``backbone.`` prefix, with its ``mask_token``)."""
+def dinov2_file(tmp_path_factory, fill_rule_model):
+    """A checkpoint under DINOv2's names (no ``backbone.`` prefix, with its ``mask_token``;
+    ~340 MB, removed when the module's tests are done)."""
     sd = {
         k.removeprefix("backbone."): v.clone()
         for k, v in fill_rule_model.state_dict().items()
@@ -28,7 +30,8 @@ def dinov2_file(tmp_path_factory, fill_rule_model) -> Path:
     sd["mask_token"] = torch.zeros(1, 768)
     path = tmp_path_factory.mktemp("dinov2") / "dinov2_vitb14_pretrain.pth"
     torch.save(sd, path)
-    return path
+    yield path
+    shutil.rmtree(path.parent, ignore_errors=True)
 
 
 def test_backbone_from_dinov2_and_a_fresh_seeded_aggregator(dinov2_file, fill_rule_model):
