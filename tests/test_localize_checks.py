@@ -8,7 +8,9 @@ expected before descriptors are computed, so the weights are never looked for
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -200,3 +202,19 @@ def test_query_paths_are_read_as_hloc_reads_them(tmp_path: Path) -> None:
         (qdir / "spaced.txt").write_text(line + "\n")
         with pytest.raises(ImageListError, match="contain whitespace"):
             list_images(qdir, qdir / "spaced.txt")
+
+
+def test_pycolmap_leaves_no_log_file(synthetic_reference: Path, tmp_path: Path, capsys) -> None:
+    """pycolmap's error for a bad SIFT setting is in no glog file of $TMPDIR (it left three
+    per run there, one per level)."""
+    message = "Check failed: max_num_features > 0"
+
+    def in_tmp() -> int:
+        ours = Path(tempfile.gettempdir()).glob(f"*.log.*.{os.getpid()}")
+        return sum(p.read_text(errors="replace").count(message) for p in ours)
+
+    before = in_tmp()
+    bad = ["--set", "features.extraction.sift.max_num_features=-5"]
+    assert _localize(synthetic_reference, PHOTO, tmp_path / "poses.txt", *bad) == 1
+    assert "max_num_features > 0" in capsys.readouterr().err
+    assert in_tmp() == before

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import tempfile
+import uuid
 from pathlib import Path
 
 import pycolmap
@@ -97,3 +100,21 @@ def test_scan_names_the_outputs_folders_it_leaves_out(
     (only / "run" / "stages.json").write_text("{}")
     with pytest.raises(ImageListError, match=rf"outputs folder \({only / 'run'}\)"):
         scan_images(only, elsewhere)
+
+
+def test_pycolmap_warnings_go_to_the_outputs_log_alone(tmp_path: Path) -> None:
+    """glog writes each WARNING and ERROR into per-level files of $TMPDIR too; while megaloc-sfm's
+    log is open, they go to the outputs log alone (a run left three files in /tmp before)."""
+    from megaloc_sfm.colmap.runner import ColmapLog
+
+    out = tmp_path / "out"
+    out.mkdir()
+    message = f"megaloc-sfm test warning {uuid.uuid4().hex}"
+    with ColmapLog(out):
+        pycolmap.logging.warning(message)
+        pycolmap.logging.error(message)
+    ours = Path(tempfile.gettempdir()).glob(f"*.log.*.{os.getpid()}")
+    leaked = [p.name for p in ours if message in p.read_text(errors="replace")]
+    assert not leaked, f"pycolmap's warnings left in {tempfile.gettempdir()}: {leaked}"
+    (log,) = out.glob("pycolmap-*")
+    assert log.read_text().count(message) == 2

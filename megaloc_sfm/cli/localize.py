@@ -103,8 +103,10 @@ def _body(args: argparse.Namespace) -> int:
     import pycolmap
 
     from ..colmap import localize, pose_eval
+    from ..colmap.runner import glog_files_off
     from ..errors import UserError
 
+    glog_files_off()  # pycolmap's messages: on stderr (all of them with --verbose), in no file
     pycolmap.logging.alsologtostderr = bool(args.verbose)
     if args.output is None:
         raise UserError("--output is required (the pose file to write)")

@@ -180,7 +180,9 @@ def _body(args: argparse.Namespace) -> int:
 
     from ..colmap import sfm
     from ..colmap.reconstruction import MappingError
+    from ..colmap.runner import glog_files_off
 
+    glog_files_off()  # pycolmap's log goes to the outputs folder alone (colmap.runner.ColmapLog)
     pycolmap.logging.alsologtostderr = bool(args.verbose)
     conf = conf_from_args(args)
     summary_path = args.outputs / sfm.SUMMARY_NAME

@@ -128,6 +128,19 @@ class Runner:
         return info
 
 
+def glog_files_off() -> None:
+    """Make pycolmap (glog) write no log file: by default it leaves one file per level in
+    ``$TMPDIR`` (``<program>.<host>.<user>.log.<LEVEL>.<time>.<pid>``) each run. Its messages
+    still reach stderr as ``pycolmap.logging.stderrthreshold`` and ``alsologtostderr`` say."""
+    for level in (
+        pycolmap.logging.INFO,
+        pycolmap.logging.WARNING,
+        pycolmap.logging.ERROR,
+        pycolmap.logging.FATAL,
+    ):
+        pycolmap.logging.set_log_destination(level, "")
+
+
 class ColmapLog:
     """pycolmap's (glog) log, ``outputs/pycolmap-<time>.<pid>``, started by the first stage
     that runs pycolmap.
@@ -139,7 +152,7 @@ class ColmapLog:
     Creating it points pycolmap's log at ``outputs``; leaving the ``with`` block (or
     :meth:`close`) gives the log back, error or not. glog cannot report where its log
     went before, so it goes back to stderr alone (as ``pycolmap.logging.alsologtostderr``
-    and ``stderrthreshold`` say), with no log file.
+    and ``stderrthreshold`` say), with no log file, nor glog's per-level files in ``$TMPDIR``.
     """
 
     def __init__(self, outputs: Path) -> None:
@@ -147,7 +160,8 @@ class ColmapLog:
         self.before = set(outputs.glob(LOG_PREFIX + "*"))
         self.started = False
         self.closed = False
-        # pycolmap's own messages, if any, go there too
+        # pycolmap's own messages, if any, go there too (the INFO file holds every level)
+        glog_files_off()
         pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(outputs / LOG_PREFIX))
 
     def __enter__(self) -> ColmapLog:
