@@ -26,3 +26,8 @@ def __getattr__(name: str) -> Any:
 
         return load_megaloc
     raise AttributeError(f"module 'megaloc_sfm' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    # the lazy names too (tab completion in notebooks)
+    return sorted(set(globals()) | set(__all__))

@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
+from .config import ConfigError
 from .extract_conf import (
     confs,
     default_conf,
@@ -46,10 +47,12 @@ from .extract_env import (
     autocast_for,
     cast_for_autocast,
     check_output,
+    eval_mode,
     file_attrs,
     fingerprint,
     pick_device,
     shard_from_env,
+    usable_cpus,
 )
 from .extract_io import (
     HINT,
@@ -272,6 +275,10 @@ def _extract(
     ``fingerprints``: name -> ``(size, mtime_ns)`` of its file, recorded with the descriptor.
     """
     workers = min(int(conf["num_workers"]), len(todo))
+    cpus = usable_cpus()
+    if workers > cpus:  # torch warns (twice) and the extra workers only compete for the cores
+        logger.info("num_workers %d > the %d CPU(s) this process may use: %d", workers, cpus, cpus)
+        workers = cpus
     logger.info("Describing %d image(s) on %s (%s)", len(todo), device, conf["precision"])
     loader = DataLoader(
         ImageDataset(image_dir, todo, conf),
@@ -307,7 +314,8 @@ def _extract(
         report.extracted.extend(batch)
         bar.update(len(items))
 
-    with Progress(len(todo), "megaloc-extract", "img", log=logger) as bar:
+    bar = Progress(len(todo), "megaloc-extract", "img", log=logger)
+    with bar, eval_mode(model):  # a model given in training mode: its dropout would noise them
         for name, tensor, size, error in loader:
             if tensor is None:
                 logger.warning("%s: no descriptor", error)
@@ -346,7 +354,11 @@ def _summary(report: ExtractReport, total: int) -> None:
 def main(
     conf: str | Mapping[str, Any] | None,
     image_dir: str | Path,
-    output: str | Path,
+    output: str | Path | None = None,
+    *,
+    export_dir: str | Path | None = None,
+    feature_path: str | Path | None = None,
+    as_half: bool | None = None,
     **kwargs: Any,
 ) -> Path:
     """hloc's ``main(conf, image_dir, export_dir)``: :func:`run`, returning the file written.
@@ -354,9 +366,26 @@ def main(
     ``output`` is the descriptor file (a name ending with ``.h5``/``.hdf5``), or else
     a folder, made if missing, as hloc's ``export_dir``: the file is then
     ``output / (conf["output"] + ".h5")``, e.g. ``global-feats-megaloc.h5``, as hloc
-    names its exports. Other keyword arguments are :func:`run`'s.
+    names its exports. hloc's keywords work too: ``export_dir`` (that folder),
+    ``feature_path`` (that file; it wins over ``export_dir``, as in hloc) and ``as_half``
+    (the conf's ``as_half``: float16 descriptors; hloc's default is True, this conf's
+    False). Other keyword arguments are :func:`run`'s.
     """
     conf = get_conf(conf)
+    if as_half is not None:
+        conf = get_conf({**conf, "as_half": as_half})
+    if output is not None and (export_dir is not None or feature_path is not None):
+        raise ConfigError("extract.main: give output, or hloc's export_dir or feature_path")
+    if feature_path is not None:
+        check_output(feature_path, "feature_path")
+        return run(conf, image_dir, feature_path, **kwargs).output
+    if export_dir is not None:
+        output = Path(export_dir) / f"{conf['output']}.h5"
+    if output is None:
+        raise ConfigError(
+            "extract.main needs output: the descriptor file (.h5) or a folder for it "
+            "(or hloc's export_dir / feature_path)"
+        )
     raw = os.fspath(output)
     path = Path(raw)
     named_file = path.suffix.lower() in (".h5", ".hdf5") or (path.exists() and not path.is_dir())

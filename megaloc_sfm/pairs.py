@@ -161,7 +161,7 @@ def retrieve(
     most = len(db) if inside < len(queries) else len(db) - 1
     if num > most:
         logger.warning(
-            "num %d (--num) is more than the %d database image(s) available per query; using %d%s",
+            "num %d is more than the %d database image(s) available per query; using %d%s",
             num,
             most,
             most,
@@ -341,7 +341,13 @@ def main(
 
 
 def _split_kwargs(kwargs: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(selection arguments of :func:`retrieve`, conf overrides); TypeError on anything else."""
+    """(selection arguments of :func:`retrieve`, conf overrides); TypeError on anything else.
+
+    hloc's ``num_matched`` is the conf's ``num``."""
+    if "num_matched" in kwargs:
+        if "num" in kwargs:
+            raise TypeError("pairs.main(): give num or hloc's num_matched, not both")
+        kwargs = {("num" if k == "num_matched" else k): v for k, v in kwargs.items()}
     params = [
         n for n, p in inspect.signature(retrieve).parameters.items() if p.kind is p.KEYWORD_ONLY
     ]

@@ -8,7 +8,9 @@ the wrong type is a one-line ConfigError naming ``conf.KEY``.
 from __future__ import annotations
 
 import copy
+import os
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -47,7 +49,13 @@ def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
         return copy.deepcopy(default_conf)
     if isinstance(conf, str):
         if conf not in confs:
-            raise ConfigError(f"unknown pairs preset '{conf}'; known: {', '.join(confs)}")
+            hint = ""
+            if Path(conf).suffix.lower() in (".h5", ".hdf5", ".txt") or os.sep in conf:
+                hint = (
+                    " (it looks like a file: the conf comes first, then the descriptors, as in "
+                    "pairs.main(None, 'global-feats-megaloc.h5', 'pairs.txt', num=20))"
+                )
+            raise ConfigError(f"unknown pairs preset '{conf}'{hint}; known: {', '.join(confs)}")
         return copy.deepcopy(confs[conf])
     out = merge_conf(default_conf, conf)
     if out["index"] not in ("torch", "faiss"):

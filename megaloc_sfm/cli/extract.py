@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _body(args: argparse.Namespace) -> int:
-    from ..config import merge_conf
+    from ..config import ConfigError, merge_conf
     from ..extract import get_conf
     from ..extract import run as extract
 
@@ -99,7 +99,13 @@ def _body(args: argparse.Namespace) -> int:
     override = {k: v for k, v in override.items() if v is not None}
     if args.as_half:
         override["as_half"] = True
-    conf = get_conf(merge_conf(conf, override))
+    try:
+        conf = get_conf(merge_conf(conf, override))
+    except ConfigError as err:  # name the option the user typed
+        key = str(err).split(" ", 1)[0]
+        if key in override and key != "as_half":
+            raise ConfigError(f"--{key.replace('_', '-')} {str(err).split(' ', 1)[1]}") from None
+        raise
     report = extract(
         conf,
         args.images,
@@ -112,7 +118,7 @@ def _body(args: argparse.Namespace) -> int:
         # the names and reasons are in the log (a warning each, and the summary)
         print(
             f"megaloc-extract: {len(report.failed)} image(s) failed and have no descriptor in "
-            f"{report.output} (listed above); {len(report.extracted)} extracted, "
+            f"{report.output} (listed in the log); {len(report.extracted)} extracted, "
             f"{len(report.skipped)} already there"
         )
         return 1

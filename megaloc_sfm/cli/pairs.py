@@ -115,7 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="faiss index_factory string: Flat (exact, default), or approximate IVF<k>,Flat / "
         "IVF<k>,PQ64, which need at least k database descriptors (about 39*k to train well)",
     )
-    eng.add_argument("--nprobe", type=int, default=32, help="IVF lists searched (approximate)")
+    eng.add_argument(
+        "--nprobe", type=int, default=32, help="IVF lists searched (approximate; default 32)"
+    )
     eng.add_argument(
         "--precision",
         choices=("fp32", "bf16"),
@@ -123,9 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="torch index scores: fp32 (default) or bf16 (faster on GPUs; rows whose ranking "
         "bf16 cannot settle are recomputed in fp32)",
     )
-    eng.add_argument("--memory-budget", type=float, default=512, help="MB per score block")
+    eng.add_argument(
+        "--memory-budget", type=float, default=512, help="MB per score block (default 512)"
+    )
     eng.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
-    add_set_arg(p, "min_score=0.3", "pairs conf (they win over the options above)")
+    add_set_arg(p, "min_score=0.3, winning over the option of that key", "pairs conf")
     p.add_argument(
         "--visualize",
         type=nonempty("--visualize", "a path", Path),
@@ -204,8 +208,7 @@ def _visualize(args: argparse.Namespace, pairs_path: Path, descriptors: Path | N
         pairs_path, args.images, args.visualize, descriptors=descriptors, num=args.num,
         db_descriptors=args.db_descriptors,
     )  # fmt: skip
-    record_pictures(args.visualize, written)
-    logger.info("Drew %d picture(s) in %s", len(written), args.visualize)
+    record_pictures(args.visualize, written)  # viz logs how many it drew, and where
 
 
 #: how the library's messages name its arguments: the options that give them
@@ -263,7 +266,16 @@ def body(args: argparse.Namespace) -> int:
     )  # fmt: skip
     if args.visualize is not None:
         _visualize(args, report.output, report.descriptors)
-    return 1 if report.failed else 0
+    # stdout: what was written, as megaloc-extract says it; the log is on stderr
+    if report.failed:
+        print(
+            f"megaloc-pairs: {len(report.failed)} image(s) could not be read and have no pairs "
+            f"(listed in the log); {report.num_pairs} pairs of {report.num_queries} queries in "
+            f"{report.output}"
+        )
+        return 1
+    print(f"{report.output}: {report.num_pairs} pairs of {report.num_queries} queries")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
