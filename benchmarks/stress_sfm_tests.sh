@@ -8,19 +8,24 @@ cd "$(dirname "$0")/.."
 REPEATS="${1:-2}"
 THREADS="${2:-1 2 4 8}"
 MODULES="tests/test_sfm_sacre_coeur.py tests/test_sfm_resume.py tests/test_sfm_synthetic.py"
+LOGS="$(mktemp -d -t megaloc-stress.XXXXXX)"  # a failed run's log is kept there
 fails=0
 runs=0
 for t in $THREADS; do
   for r in $(seq "$REPEATS"); do
     runs=$((runs + 1))
-    if MEGALOC_TEST_THREADS="$t" python -m pytest -q -rP -p no:cacheprovider $MODULES >"/tmp/stress_sfm_$t-$r.log" 2>&1; then
-      echo "threads=$t run=$r: passed ($(tail -1 "/tmp/stress_sfm_$t-$r.log"))"
+    log="$LOGS/threads$t-run$r.log"
+    # shellcheck disable=SC2086  # the module list is meant to split
+    if MEGALOC_TEST_THREADS="$t" python -m pytest -q -rP -p no:cacheprovider $MODULES >"$log" 2>&1; then
+      echo "threads=$t run=$r: passed ($(tail -1 "$log"))"
+      rm -f "$log"
     else
       fails=$((fails + 1))
-      echo "threads=$t run=$r: FAILED, see /tmp/stress_sfm_$t-$r.log"
-      grep -E "^(FAILED|ERROR)" "/tmp/stress_sfm_$t-$r.log"
+      echo "threads=$t run=$r: FAILED, see $log"
+      grep -E "^(FAILED|ERROR)" "$log"
     fi
   done
 done
 echo "$fails of $runs runs failed"
+rmdir "$LOGS" 2> /dev/null || true  # empty when every run passed
 [ "$fails" -eq 0 ]

@@ -126,13 +126,15 @@ def check_output(output: str | Path, option: str = "--output") -> None:
 
 @contextlib.contextmanager
 def eval_mode(model: torch.nn.Module) -> Iterator[None]:
-    """``model`` in eval mode, then back in the mode it came in, error or not."""
-    training = model.training
+    """``model`` in eval mode, then each of its modules back in the mode it came in (a
+    wrapper in training mode around a model in eval mode stays so), error or not."""
+    modes = [(m, m.training) for m in model.modules()]
     model.eval()
     try:
         yield
     finally:
-        model.train(training)
+        for m, training in modes:
+            m.training = training
 
 
 def usable_cpus() -> int:

@@ -24,9 +24,9 @@ import math
 from dataclasses import dataclass
 
 import torch
-from tqdm import tqdm
 
 from .devices import exact_fp32
+from .progress import Progress
 
 logger = logging.getLogger(__name__)
 
@@ -311,8 +311,9 @@ def topk(
     db_dev, db_f32 = _place(db, dev, bf16, memory_budget_mb)
     dtype = db_dev.dtype  # bfloat16 or float32: the scanned copy's
     blocks = range(0, Nq, qb)
-    with exact_fp32():  # float32 products stay float32 (no TF32) whatever the caller set
-        for q0 in tqdm(blocks, desc="top-k", unit="block", disable=None if progress else True):
+    bar = Progress(len(blocks), "top-k", "block", enabled=progress, log=logger)
+    with bar, exact_fp32():  # float32 products stay float32 (no TF32) whatever the caller set
+        for q0 in blocks:
             q = query[q0 : q0 + qb].to(dev, dtype=torch.float32)
             ex = exclude[q0 : q0 + qb].to(dev) if exclude is not None else None
             if not bf16:
@@ -336,5 +337,6 @@ def topk(
             out_v[q0 : q0 + qb] = v.cpu()
             out_i[q0 : q0 + qb] = i.cpu()
             stats.blocks += 1
+            bar.update()
     logger.debug("top-%d: %s", k, stats)
     return out_v, out_i

@@ -15,9 +15,9 @@ import re
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from .errors import UserError
+from .progress import Progress
 
 logger = logging.getLogger(__name__)
 
@@ -138,18 +138,21 @@ def faiss_topk(
     out_v = np.full((Nq, k), -math.inf, np.float32)
     out_i = np.full((Nq, k), -1, np.int64)
     blocks = range(0, Nq, batch)
-    for s in tqdm(blocks, desc="faiss", unit="block", disable=None if progress else True):
-        rows = np.arange(s, min(s + batch, Nq))
-        width = kk
-        while rows.size:
-            v, i, last = _search(index, q[rows], width, None if ex is None else ex[rows], min_score)
-            out_v[rows], out_i[rows] = v[:, :k], i[:, :k]
-            # FAISS cuts ties at its k-th result arbitrarily: where the last result
-            # returned ties with the k-th kept one, search those rows wider
-            if width >= len(d):
-                break
-            rows = rows[np.isfinite(v[:, k - 1]) & (last == v[:, k - 1])]
-            width = min(len(d), 2 * width)
+    with Progress(len(blocks), "faiss", "block", enabled=progress, log=logger) as bar:
+        for s in blocks:
+            rows = np.arange(s, min(s + batch, Nq))
+            width = kk
+            while rows.size:
+                exr = None if ex is None else ex[rows]
+                v, i, last = _search(index, q[rows], width, exr, min_score)
+                out_v[rows], out_i[rows] = v[:, :k], i[:, :k]
+                # FAISS cuts ties at its k-th result arbitrarily: where the last result
+                # returned ties with the k-th kept one, search those rows wider
+                if width >= len(d):
+                    break
+                rows = rows[np.isfinite(v[:, k - 1]) & (last == v[:, k - 1])]
+                width = min(len(d), 2 * width)
+            bar.update()
     return torch.from_numpy(out_v), torch.from_numpy(out_i)
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .progress import Progress
 from .viz_pairs import (
     PAIRS_ONLY_COLOR,
     UNPAIRED_COLOR,
@@ -293,26 +294,27 @@ def save_retrieval_rows(
     Returns:
         the written paths, in ``select`` order.
     """
-    from tqdm import tqdm
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     select = range(len(query_names)) if select is None else select
     written: list[Path] = []
-    shown = None if len(select) >= 20 else True  # a bar for many pictures, on a terminal
-    for qi in tqdm(list(select), desc="pictures", unit="query", disable=shown):
-        row = [int(j) for j in indices[qi][:k] if int(j) >= 0]
-        pos_set = None if positives is None else {int(p) for p in positives[qi]}
-        written.append(
-            save_retrieval_row(
-                Path(query_dir) / query_names[qi],
-                [Path(db_dir) / db_names[j] for j in row],
-                out_dir / picture_name(qi, query_names[qi]),
-                None if scores is None else [float(s) for s in scores[qi][: len(row)]],
-                None if pos_set is None else [j in pos_set for j in row],
-                query_label=query_names[qi],
-                labels=[db_names[j] for j in row],
-                tile_height=tile_height,
+    # a bar (or, off a terminal, a log line now and then) for many pictures
+    bar = Progress(len(select), "pictures", "query", enabled=len(select) >= 20, log=logger)
+    with bar:
+        for qi in select:
+            row = [int(j) for j in indices[qi][:k] if int(j) >= 0]
+            pos_set = None if positives is None else {int(p) for p in positives[qi]}
+            written.append(
+                save_retrieval_row(
+                    Path(query_dir) / query_names[qi],
+                    [Path(db_dir) / db_names[j] for j in row],
+                    out_dir / picture_name(qi, query_names[qi]),
+                    None if scores is None else [float(s) for s in scores[qi][: len(row)]],
+                    None if pos_set is None else [j in pos_set for j in row],
+                    query_label=query_names[qi],
+                    labels=[db_names[j] for j in row],
+                    tile_height=tile_height,
+                )
             )
-        )
+            bar.update()
     return written

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Create (or reuse) the virtual environment .venv and install megaloc_sfm into it.
 # Sourced by scripts/demo.sh and scripts/test.sh; safe to run again (it only adds what is missing).
+# Usage: bash scripts/setup_env.sh [EXTRAS]   (pyproject's extras: dev, the default, train or faiss)
 set -euo pipefail
+EXTRAS="${1:-dev}"
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${MEGALOC_VENV:-$ROOT/.venv}"
 PY="${PYTHON:-python3}"
@@ -16,6 +18,6 @@ if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
   "$VENV/bin/python" -m pip install --quiet "torch==2.13.0" \
     || "$VENV/bin/python" -m pip install --quiet "torch>=2.1" --index-url https://download.pytorch.org/whl/cpu
 fi
-echo "[setup] installing megaloc_sfm and its dependencies ($1)"
-"$VENV/bin/python" -m pip install --quiet -e "$ROOT[$1]"
+echo "[setup] installing megaloc_sfm and its dependencies ($EXTRAS)"
+"$VENV/bin/python" -m pip install --quiet -e "$ROOT[$EXTRAS]"
 export PATH="$VENV/bin:$PATH"

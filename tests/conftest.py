@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -37,7 +38,8 @@ def _disk_line(config: pytest.Config) -> str:
     if free < DISK_NEEDED_GB:
         line += (
             f"; WARNING: the suite needs about {DISK_NEEDED_GB} GB there (full-size checkpoints), "
-            "so tests may fail with 'no space left': free some space or pass --basetemp DIR"
+            "so tests may fail with 'no space left': free some space or pass --basetemp DIR "
+            "(pytest keeps that folder's files, but for the checkpoints, until the next run)"
         )
     return line
 
@@ -52,6 +54,15 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
     line = config.stash.get(_DISK_KEY, None) or _disk_line(config)
     if "WARNING" in line:
         terminalreporter.write_line(line, yellow=True)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_glog_files() -> None:
+    """pycolmap called in this process writes no glog file in $TMPDIR (as the CLIs do), so
+    that the suite leaves none there; tests of that set glog's destinations themselves."""
+    from megaloc_sfm.colmap.runner import glog_files_off
+
+    glog_files_off()
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -75,12 +86,14 @@ def data_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
-def fill_rule_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A full-size MegaLoc checkpoint (.safetensors, ~915 MB) filled by the reference fill rule."""
+def fill_rule_weights(tmp_path_factory: pytest.TempPathFactory):
+    """A full-size MegaLoc checkpoint (.safetensors, ~915 MB) filled by the reference fill rule,
+    removed at the session's end (pytest keeps a --basetemp folder given to it)."""
     from megaloc_sfm.testing import write_fill_rule_checkpoint
 
     path = tmp_path_factory.mktemp("weights") / "megaloc_fill_rule.safetensors"
-    return write_fill_rule_checkpoint(path)
+    yield write_fill_rule_checkpoint(path)
+    path.unlink(missing_ok=True)
 
 
 @pytest.fixture(scope="session")
@@ -239,3 +252,18 @@ def frame_spans(img: np.ndarray) -> tuple[int, int, list[tuple[int, int]]]:
     framed = ~np.all(img[y0 + 1] == 255, axis=-1)
     edges = np.flatnonzero(np.diff(np.r_[0, framed.astype(int), 0]))
     return y0, y1, list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
+def free_port() -> int:
+    """A TCP port free now on this machine (for torchrun's rendezvous: a fixed one fails
+    when another test run, a CI run say, holds it)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def torchrun_env(tmp: Path, **extra: str) -> dict[str, str]:
+    """The environment of a torchrun subprocess: its ``torchelastic_*`` folders in ``tmp``
+    (torch makes them in $TMPDIR and leaves them), one thread per process."""
+    (tmp / "tmpdir").mkdir(parents=True, exist_ok=True)
+    return {**os.environ, "TMPDIR": str(tmp / "tmpdir"), "OMP_NUM_THREADS": "1", **extra}

@@ -331,3 +331,23 @@ def test_the_hubs_retry_warnings_stay_quiet_under_the_cli() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "Retrying" not in out.stderr and "ours" in out.stderr
+
+
+def test_a_later_verbose_call_is_verbose_and_the_users_setting_wins(monkeypatch) -> None:
+    """HF_HUB_VERBOSITY set by an earlier (quiet) call follows the next call's -v; one the
+    user set is left as it is."""
+    import logging
+
+    from megaloc_sfm.cli import common
+
+    monkeypatch.delenv("HF_HUB_VERBOSITY", raising=False)
+    monkeypatch.setattr(common, "_hf_verbosity", None)
+    hub = logging.getLogger("huggingface_hub")
+    monkeypatch.setattr(hub, "level", hub.level)
+    common.setup_logging(False)
+    assert os.environ["HF_HUB_VERBOSITY"] == "error"
+    common.setup_logging(True)
+    assert os.environ["HF_HUB_VERBOSITY"] == "info"
+    monkeypatch.setenv("HF_HUB_VERBOSITY", "warning")  # the user's own
+    common.setup_logging(False)
+    assert os.environ["HF_HUB_VERBOSITY"] == "warning"

@@ -49,6 +49,28 @@ def test_a_model_in_training_mode_gives_the_eval_descriptors(photos, tmp_path, f
     )
 
 
+def test_a_wrapper_in_training_mode_leaves_its_model_in_eval_mode(
+    photos, tmp_path, fill_rule_model
+):
+    """Each module gets its own mode back: a new wrapper (training mode, as every new
+    torch Module) around the shared eval-mode model does not switch that model to training."""
+    import torch
+
+    class Wrapper(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.net = fill_rule_model
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.net(x)
+
+    wrapper = Wrapper()
+    assert wrapper.training and not fill_rule_model.training
+    extract.run(PRESET, photos, tmp_path / "w.h5", model=wrapper)
+    assert wrapper.training
+    assert not any(m.training for m in fill_rule_model.modules())
+
+
 def test_workers_are_capped_at_the_usable_cpus(photos, tmp_path, fill_rule_model, monkeypatch):
     monkeypatch.setattr(extract, "usable_cpus", lambda: 1)
     conf = {**extract.get_conf(PRESET), "num_workers": 3}

@@ -8,9 +8,7 @@ expected before descriptors are computed, so the weights are never looked for
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -205,16 +203,18 @@ def test_query_paths_are_read_as_hloc_reads_them(tmp_path: Path) -> None:
 
 
 def test_pycolmap_leaves_no_log_file(synthetic_reference: Path, tmp_path: Path, capsys) -> None:
-    """pycolmap's error for a bad SIFT setting is in no glog file of $TMPDIR (it left three
-    per run there, one per level)."""
-    message = "Check failed: max_num_features > 0"
+    """pycolmap's error for a bad SIFT setting is in no glog file (by default one per level
+    in $TMPDIR: it left three per run there)."""
+    from test_sfm_logs import glog_elsewhere, glog_text
 
-    def in_tmp() -> int:
-        ours = Path(tempfile.gettempdir()).glob(f"*.log.*.{os.getpid()}")
-        return sum(p.read_text(errors="replace").count(message) for p in ours)
+    from megaloc_sfm.colmap.runner import glog_files_off
 
-    before = in_tmp()
+    elsewhere = tmp_path / "elsewhere"
+    glog_elsewhere(elsewhere)
     bad = ["--set", "features.extraction.sift.max_num_features=-5"]
-    assert _localize(synthetic_reference, PHOTO, tmp_path / "poses.txt", *bad) == 1
+    try:
+        assert _localize(synthetic_reference, PHOTO, tmp_path / "poses.txt", *bad) == 1
+    finally:
+        glog_files_off()
     assert "max_num_features > 0" in capsys.readouterr().err
-    assert in_tmp() == before
+    assert "max_num_features" not in glog_text(elsewhere)

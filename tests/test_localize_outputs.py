@@ -194,3 +194,31 @@ def test_the_bundled_localize_config_sets_no_sfm_camera_setting(folder: str) -> 
     conf = load_yaml(path)
     localize.refuse_sfm_only(conf)
     localize.check_conf(merge_conf(localize.default_conf, conf, path.name))
+
+
+# -- W5: a run that poses no query exited 0 ------------------------------------------------------
+
+
+def test_a_run_that_poses_no_query_exits_1_after_writing_its_outputs(
+    run, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Every query fails and no fallback is asked for: the poses (none), the log with each
+    reason and the asked-for evaluation are all written, then one error line and exit 1.
+    With --fallback top1 every query has a pose: exit 0."""
+    out = tmp_path / "out"
+    gt = _gt(tmp_path / "gt.txt", 1000.0)
+    assert run("--fallback", "none", "--evaluate", str(gt)) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines()[-1].startswith(
+        f"megaloc-localize: error: no query of 2 was localized ({PHOTOS[0]}: fewer than 4 "
+        f"2D-3D matches; {PHOTOS[1]}: fewer than 4 2D-3D matches); {out / 'poses.txt'} holds "
+        f"no pose and {out / 'poses_log.json'} every query's reason"
+    ), err
+    assert (out / "poses.txt").read_text() == ""
+    log = json.loads((out / "poses_log.json").read_text())
+    assert log["summary"]["localized"] == 0 and log["summary"]["failed"] == sorted(PHOTOS)
+    evaluation = json.loads((out / "poses_eval.json").read_text())
+    assert evaluation["evaluated"] == 2 and evaluation["failed"] == 2
+
+    assert run("--overwrite") == 0  # --fallback top1: two poses, none localized
+    assert sorted(pe.read_poses(out / "poses.txt")) == sorted(PHOTOS)

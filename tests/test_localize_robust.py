@@ -6,6 +6,7 @@ import io
 import json
 import logging
 import re
+import shutil
 import sys
 from pathlib import Path
 
@@ -114,3 +115,100 @@ def test_progress_and_log_lines_do_not_mix(
         assert "localize: 100%" in text  # the bar is drawn, apart from the log lines
     else:
         assert "\r" not in text and "localize:" not in text  # no bar in a log file
+
+
+# -- a query MegaLoc cannot describe fails alone; a run that poses no query exits 1 -----------
+
+
+def _truncate(path: Path, source: Path) -> None:
+    """``path``: the first third of the JPEG ``source`` (Pillow: "image file is truncated")."""
+    data = source.read_bytes()
+    path.write_bytes(data[: len(data) // 3])
+
+
+def test_a_query_megaloc_cannot_describe_fails_alone(
+    reference: Path,
+    data_dir: Path,
+    tmp_path: Path,
+    fill_rule_model: object,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    qdir = _queries(tmp_path / "q", data_dir, webp=False)
+    _truncate(qdir / "5_trunc.jpg", data_dir / "lund/images/05.jpg")
+    out = tmp_path / "poses.txt"
+    images = data_dir / "lund" / "images"
+    with caplog.at_level(logging.INFO, logger="megaloc_sfm"):
+        localize.main(CONF, reference / "sfm", images, qdir, out, model=fill_rule_model)
+    log = json.loads(localize.log_path(out).read_text())
+    assert log["summary"]["queries"] == 3 and log["summary"]["failed"] == ["5_trunc.jpg"]
+    entry = log["queries"]["5_trunc.jpg"]
+    assert entry["success"] is False and entry["retrieved"] == [] and entry["fallback"] is False
+    assert entry["reason"].startswith("MegaLoc could not describe it: cannot read image ")
+    assert "5_trunc.jpg" in entry["reason"] and "truncated" in entry["reason"]
+    assert sorted(read_poses(out)) == ["b.jpg", "c.jpg"]  # the others were localized
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert any(m.startswith("5_trunc.jpg: failed, MegaLoc could not describe") for m in warned)
+
+    # the only query: nothing to retrieve for, the outputs still written
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    (qdir / "5_trunc.jpg").rename(alone / "5_trunc.jpg")
+    out2 = tmp_path / "alone.txt"
+    localize.main(CONF, reference / "sfm", images, alone, out2, model=fill_rule_model)
+    log = json.loads(localize.log_path(out2).read_text())
+    assert log["summary"]["failed"] == ["5_trunc.jpg"] and out2.read_text() == ""
+
+
+def test_a_reference_image_megaloc_cannot_describe_stops_the_run(
+    reference: Path, data_dir: Path, tmp_path: Path, fill_rule_model: object
+) -> None:
+    """The reference images are the map: one that cannot be described is an error naming it,
+    before any query is localized and with no output written."""
+    from megaloc_sfm.errors import UserError
+
+    ref = tmp_path / "ref"
+    shutil.copytree(reference, ref)  # its descriptor cache is this copy's
+    images = copy_images(tmp_path / "images", {n: f"lund/images/{n}" for n in REFERENCE})
+    _truncate(images / "03.jpg", data_dir / "lund/images/03.jpg")
+    qdir = _queries(tmp_path / "q", data_dir, webp=False)
+    out = tmp_path / "poses.txt"
+    with pytest.raises(UserError, match=r"could not describe 1 reference image\(s\) of .*03\.jpg"):
+        localize.main(CONF, ref / "sfm", images, qdir, out, model=fill_rule_model)
+    assert not out.exists() and not localize.log_path(out).exists()
+
+
+def test_a_run_that_localizes_no_query_exits_1_after_its_outputs(
+    reference: Path,
+    data_dir: Path,
+    tmp_path: Path,
+    fill_rule_weights: Path,
+    capsys: pytest.CaptureFixture[str],
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """--min-inliers above any count: each query's line says why it failed, the outputs are
+    written (an empty poses.txt, every reason in the log), then one error line, exit 1."""
+    from megaloc_sfm.cli import localize as localize_cli
+
+    qdir = _queries(tmp_path / "q", data_dir, webp=False)
+    _truncate(qdir / "5_trunc.jpg", data_dir / "lund/images/05.jpg")
+    out = tmp_path / "poses.txt"
+    argv = ["--reference", str(reference / "sfm"), "--reference-images"]
+    argv += [str(data_dir / "lund" / "images"), "--queries", str(qdir), "--output", str(out)]
+    argv += ["--num", "8", "--min-inliers", "100000", "--weights", str(fill_rule_weights)]
+    argv += ["--set", "descriptors.preset=megaloc-max224", "descriptors.conf.device=cpu"]
+    with caplog.at_level(logging.INFO, logger="megaloc_sfm"):
+        assert localize_cli.main(argv) == 1
+    err = capsys.readouterr().err
+    line = "megaloc-localize: error: no query of 3 was localized (5_trunc.jpg: MegaLoc could"
+    assert line in err and "Traceback" not in err, err
+    assert "inliers < min_inliers 100000" in err and str(localize.log_path(out)) in err
+    assert out.is_file() and out.read_text() == ""
+    log = json.loads(localize.log_path(out).read_text())
+    assert log["summary"]["localized"] == 0 and len(log["summary"]["failed"]) == 3
+    for name in ("b.jpg", "c.jpg"):
+        entry = log["queries"][name]
+        assert entry["inliers"] > 0
+        assert entry["reason"] == f"{entry['inliers']} inliers < min_inliers 100000"
+        said = f"{entry['inliers']} inliers, failed: {entry['reason']}"
+        assert any(r.getMessage().startswith(f"{name}: intrinsics from") and
+                   r.getMessage().endswith(said) for r in caplog.records)  # fmt: skip

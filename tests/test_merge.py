@@ -6,7 +6,6 @@ import json
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import copy_images
+from conftest import copy_images, free_port, torchrun_env
 
 from megaloc_sfm.cli.merge import main as merge_cli
 from megaloc_sfm.extract import get_conf, run
@@ -35,12 +34,6 @@ SOURCES = {
 }
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def sharded(tmp_path_factory, fill_rule_weights: Path, fill_rule_model):
     """Multi-node torchrun on this machine: 2 nodes x 1 process (RANK 0/1, LOCAL_RANK 0 on both),
@@ -49,7 +42,7 @@ def sharded(tmp_path_factory, fill_rule_weights: Path, fill_rule_model):
     images = copy_images(tmp / "images", SOURCES)
     out = tmp / "feats.h5"
     port = str(free_port())
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = torchrun_env(tmp, MKL_NUM_THREADS="1")
     procs = []
     for node in range(2):
         cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node-rank"]

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 import uuid
 from pathlib import Path
 
@@ -102,19 +100,33 @@ def test_scan_names_the_outputs_folders_it_leaves_out(
         scan_images(only, elsewhere)
 
 
-def test_pycolmap_warnings_go_to_the_outputs_log_alone(tmp_path: Path) -> None:
-    """glog writes each WARNING and ERROR into per-level files of $TMPDIR too; while megaloc-sfm's
-    log is open, they go to the outputs log alone (a run left three files in /tmp before)."""
-    from megaloc_sfm.colmap.runner import ColmapLog
+def glog_elsewhere(folder: Path) -> None:
+    """Point glog's WARNING and ERROR files at ``folder`` (as its default does at $TMPDIR)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for level in (pycolmap.logging.WARNING, pycolmap.logging.ERROR):
+        pycolmap.logging.set_log_destination(level, str(folder / f"glog-{int(level)}-"))
 
-    out = tmp_path / "out"
+
+def glog_text(folder: Path) -> str:
+    return "".join(p.read_text(errors="replace") for p in sorted(folder.glob("glog-*")))
+
+
+def test_pycolmap_warnings_go_to_the_outputs_log_alone(tmp_path: Path) -> None:
+    """glog writes each WARNING and ERROR into per-level files too (by default in $TMPDIR);
+    while megaloc-sfm's log is open, they go to the outputs log alone (a run left three
+    files in /tmp before)."""
+    from megaloc_sfm.colmap.runner import ColmapLog, glog_files_off
+
+    out, elsewhere = tmp_path / "out", tmp_path / "elsewhere"
     out.mkdir()
+    glog_elsewhere(elsewhere)
     message = f"megaloc-sfm test warning {uuid.uuid4().hex}"
-    with ColmapLog(out):
-        pycolmap.logging.warning(message)
-        pycolmap.logging.error(message)
-    ours = Path(tempfile.gettempdir()).glob(f"*.log.*.{os.getpid()}")
-    leaked = [p.name for p in ours if message in p.read_text(errors="replace")]
-    assert not leaked, f"pycolmap's warnings left in {tempfile.gettempdir()}: {leaked}"
+    try:
+        with ColmapLog(out):
+            pycolmap.logging.warning(message)
+            pycolmap.logging.error(message)
+    finally:
+        glog_files_off()
+    assert message not in glog_text(elsewhere)
     (log,) = out.glob("pycolmap-*")
     assert log.read_text().count(message) == 2

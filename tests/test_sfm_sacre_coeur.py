@@ -352,13 +352,13 @@ def test_unlocalizable_query_is_listed_not_guessed(
         "descriptors.preset=megaloc-max224",
     ]
     out = tmp_path / "poses.txt"
-    assert localize_cli.main([*args, "--output", str(out)]) == 0
+    assert localize_cli.main([*args, "--output", str(out)]) == 1  # no query got a pose
     assert out.read_text() == ""
     # a second run refuses to replace poses.txt / poses_log.json unless asked
     log_before = localize.log_path(out).read_text()
     assert localize_cli.main([*args, "--output", str(out)]) == 1
     assert localize.log_path(out).read_text() == log_before
-    assert localize_cli.main([*args, "--output", str(out), "--overwrite"]) == 0
+    assert localize_cli.main([*args, "--output", str(out), "--overwrite"]) == 1
     log = json.loads(localize.log_path(out).read_text())
     assert log["summary"]["failed"] == ["noise.png"]
     assert log["queries"]["noise.png"]["success"] is False

@@ -117,6 +117,7 @@ def test_descriptors_follow_the_weights_not_their_path(
     loc = ["--reference", str(out / "sfm"), "--reference-images", str(copies), "--queries"]
     loc += [str(queries), "--output", str(tmp_path / "poses.txt"), "--num", "2"]
     loc += ["--set", "descriptors.preset=megaloc-168", "descriptors.conf.num_workers=0"]
+    loc += ["--fallback", "top1"]  # a pose whatever the inliers: this test is about the caches
     assert localize_cli.main(loc) == 0
     assert mine.stat().st_mtime_ns == stamp
     assert (out / "sfm" / sfm.DESCRIPTORS_NAME).is_file()

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
 
 import numpy as np
+from conftest import free_port, torchrun_env
 
 from megaloc_sfm.train import distributed as dist_helpers
 
@@ -41,7 +41,7 @@ SCRIPT = textwrap.dedent(
 def test_gloo_two_ranks_average_gradients(tmp_path):
     script = tmp_path / "worker.py"
     script.write_text(SCRIPT)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = torchrun_env(tmp_path)
     proc = subprocess.run(
         [
             sys.executable,
@@ -50,7 +50,7 @@ def test_gloo_two_ranks_average_gradients(tmp_path):
             "--nproc_per_node",
             "2",
             "--master_port",
-            "29517",
+            str(free_port()),
             str(script),
             str(tmp_path),
         ],

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import tiny_train_args
+from conftest import free_port, tiny_train_args, torchrun_env
 from safetensors.torch import load_file
 
 from megaloc_sfm.train import toydata
@@ -77,7 +77,7 @@ def test_torchrun_one_process_gloo(tmp_path, data_dir, fill_rule_weights):
             "--nproc_per_node",
             "1",
             "--master_port",
-            "29519",
+            str(free_port()),
             "-m",
             "megaloc_sfm.cli.train",
             "--dataset",
@@ -99,6 +99,7 @@ def test_torchrun_one_process_gloo(tmp_path, data_dir, fill_rule_weights):
         capture_output=True,
         text=True,
         timeout=900,
+        env=torchrun_env(tmp_path),
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "rank 0 of 1 (gloo)" in proc.stderr

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import json
+import logging
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +16,8 @@ import yaml
 from safetensors.torch import load_file
 
 from megaloc_sfm.train import toydata
+
+LOG_LINE = re.compile(r"\[\d\d:\d\d:\d\d megaloc_sfm\.[\w.]+ (INFO|WARNING)\] ")
 
 
 @pytest.fixture(scope="module")
@@ -224,3 +229,53 @@ def test_train_cli_errors(tmp_path, train_data, capsys):
         ]
     )
     assert code == 1 and "places per sub-batch" in capsys.readouterr().err
+
+
+class _Terminal(io.StringIO):
+    """A stderr that says it is a terminal, so that tqdm draws its bar there."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def _train_logged(monkeypatch, stream: io.StringIO, tmp: Path, data, weights: Path) -> str:
+    """megaloc-train for 2 iterations (no validation) with its log on ``stream``; the text."""
+    conf = yaml.safe_load(_config(tmp, data, weights).read_text())
+    del conf["val"]
+    (tmp / "noval.yaml").write_text(yaml.safe_dump(conf))
+    monkeypatch.setattr(sys, "stderr", stream)
+    monkeypatch.setattr(logging.root, "handlers", [])  # the CLI sets its own handler up
+    monkeypatch.setattr(logging.root, "level", logging.root.level)
+    monkeypatch.setenv("HF_HUB_VERBOSITY", "error")
+    from megaloc_sfm.cli.train import main
+
+    out = tmp / f"run_{type(stream).__name__}"
+    assert main(["--config", str(tmp / "noval.yaml"), "--output", str(out)]) == 0
+    return stream.getvalue()
+
+
+def test_train_progress_on_a_terminal_and_in_a_log(
+    tmp_path, train_data, fill_rule_weights, monkeypatch
+):
+    from megaloc_sfm import progress
+
+    text = _train_logged(monkeypatch, _Terminal(), tmp_path, train_data, fill_rule_weights)
+    shown = [s for line in text.split("\n") for s in line.split("\r")]
+    saved = [s for s in shown if "saved" in s]
+    assert saved and all(LOG_LINE.match(s) for s in saved), text  # not glued to the bar
+    assert any(s.startswith("train: 100%") and "loss=" in s for s in shown), text
+
+    real = progress.Progress.__init__
+
+    def every_update(self, *args, **kwargs):  # a heartbeat at each iteration, not every 30 s
+        real(self, *args, **{**kwargs, "every_s": 0.0})
+
+    monkeypatch.setattr(progress.Progress, "__init__", every_update)
+    text = _train_logged(monkeypatch, io.StringIO(), tmp_path, train_data, fill_rule_weights)
+    assert "\r" not in text and "%|" not in text  # no bar in a log file
+    beats = [ln for ln in text.splitlines() if "megaloc_sfm.train.loop INFO] train: " in ln]
+    assert len(beats) == 2, text
+    for n, line in enumerate(beats, 1):
+        assert re.search(
+            rf"train: {n}/2 it, loss=\d+\.\d{{4}}, mined=\d\.\d\d \(\d+ s, [\d.e+-]+ it/s\)$", line
+        ), line

@@ -8,12 +8,19 @@
 #   4. benchmarks/train_memory.py, the paper's 6 x 128 images at 224 px.
 # Usage: bash benchmarks/gpu/prepare.sh here (wheels the GPU image lacks), then on the GPU machine
 #   bash benchmarks/gpu/run.sh [RESULTS_DIR]        (default: $OUT, else benchmarks/results/gpu)
-# `--dry-run` runs the same steps on the CPU at toy sizes, to check the script itself.
+# `--dry-run` runs the same steps on the CPU at toy sizes, to check the script itself; its
+# figures go to a new temporary folder (or RESULTS_DIR), never beside the recorded ones.
+# The exit status is 1 when a step failed or ran out of time (each is listed in summary.txt).
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 DRY=0
 if [ "${1:-}" = "--dry-run" ]; then DRY=1; shift; fi
-RES="${1:-${OUT:-benchmarks/results/gpu}}"
+if [ "$DRY" = 1 ]; then
+  RES="${1:-$(mktemp -d -t megaloc-gpu-dry-run.XXXXXX)}"
+else
+  RES="${1:-${OUT:-benchmarks/results/gpu}}"
+fi
+FAILED=0
 mkdir -p "$RES"
 export PYTHONUNBUFFERED=1 PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 if [ "$DRY" = 0 ] && compgen -G ".whl/*.whl" > /dev/null; then  # cp312 wheels: the GPU image
@@ -38,6 +45,7 @@ step() {  # step NAME SECONDS LOG COMMAND...: run under a time limit, record sta
   echo "== $name (limit ${limit}s)" >> "$log"
   timeout "$limit" "$@" >> "$log" 2>&1
   rc=$?
+  [ "$rc" = 0 ] || FAILED=1
   echo "$name: exit $rc, $((SECONDS - t0)) s" >> "$SUMMARY"
   tail -n +"$((lines + 1))" "$log" | tail -n 40
   tail -n 1 "$SUMMARY"
@@ -63,3 +71,7 @@ step train_memory 90 "$RES/bench.log" python3 benchmarks/train_memory.py $TRAIN 
 echo "== summary"
 cat "$SUMMARY"
 ls -l "$RES"
+if [ "$FAILED" = 1 ]; then
+  echo "some step failed or ran out of time (see $SUMMARY)"
+  exit 1
+fi

@@ -66,6 +66,10 @@ def add_set_arg(parser: argparse.ArgumentParser, example: str, what: str = "conf
 QUIET_LOGGERS = ("faiss", "h5py", "PIL", "matplotlib", "urllib3", "httpx", "filelock", "fsspec")
 
 
+_hf_verbosity: str | None = None
+"""The HF_HUB_VERBOSITY :func:`setup_logging` set last (None: none, or the user's own)."""
+
+
 def setup_logging(verbose: bool = False) -> None:
     """The only place that configures log handlers (library code never does).
 
@@ -80,8 +84,11 @@ def setup_logging(verbose: bool = False) -> None:
     for name in QUIET_LOGGERS:
         logging.getLogger(name).setLevel(logging.INFO if verbose else logging.WARNING)
     # huggingface_hub sets its own level (and handler) when imported, from HF_HUB_VERBOSITY:
-    # offline, its retries would print each warning twice, a dozen times, before our one line
-    os.environ.setdefault("HF_HUB_VERBOSITY", "info" if verbose else "error")
+    # offline, its retries would print each warning twice, a dozen times, before our one line.
+    # A value the user set is kept; one an earlier call set follows this call's verbose.
+    global _hf_verbosity
+    if os.environ.get("HF_HUB_VERBOSITY") in (None, _hf_verbosity):
+        _hf_verbosity = os.environ["HF_HUB_VERBOSITY"] = "info" if verbose else "error"
     if "huggingface_hub" in sys.modules:  # imported already: its level is set
         level = os.environ["HF_HUB_VERBOSITY"].upper()
         logging.getLogger("huggingface_hub").setLevel(getattr(logging, level, logging.ERROR))

@@ -106,8 +106,9 @@ def _body(args: argparse.Namespace) -> int:
     from ..colmap.runner import glog_files_off
     from ..errors import UserError
 
-    glog_files_off()  # pycolmap's messages: on stderr (all of them with --verbose), in no file
+    glog_files_off()  # pycolmap's messages: its errors on stderr (all with --verbose), no file
     pycolmap.logging.alsologtostderr = bool(args.verbose)
+    unposed: str | None = None  # the error of a run that posed no query
     if args.output is None:
         raise UserError("--output is required (the pose file to write)")
     if not args.output.name or args.output.is_dir():  # "" reads as "."
@@ -132,8 +133,10 @@ def _body(args: argparse.Namespace) -> int:
             reference_db=args.reference_db,
             weights=args.weights,
             overwrite=args.overwrite,
+            verbose=bool(args.verbose),
         )
-        summary = json.loads(localize.log_path(args.output).read_text())["summary"]
+        log = json.loads(localize.log_path(args.output).read_text())
+        summary = log["summary"]
         posed = summary.get("fallback_poses") or []
         more = f" ({len(posed)} more with a fallback pose)" if posed else ""
         print(
@@ -141,6 +144,8 @@ def _body(args: argparse.Namespace) -> int:
         )
         if summary["failed"]:
             print("not localized: " + " ".join(summary["failed"]))
+        if summary["queries"] and not summary["localized"] and not posed:
+            unposed = _unposed_line(args.output, log)
     elif args.evaluate is None:
         raise UserError("give --reference/--reference-images/--queries, or --evaluate GT_POSES")
     if args.evaluate is not None:
@@ -154,7 +159,23 @@ def _body(args: argparse.Namespace) -> int:
         eval_path.write_text(json.dumps(_finite(result), indent=2))
         print(f"{_evaluated_line(result)}; {pose_eval.format_recall(result)}")
         print(f"per-query errors: {eval_path}")
+    if unposed:  # after every output is written: the log keeps each query's reason
+        raise localize.LocalizationError(unposed)
     return 0
+
+
+def _unposed_line(output: Path, log: dict[str, Any]) -> str:
+    """The error of a run that localized none of its queries (nor gave one a fallback pose)."""
+    from ..colmap.localize import log_path
+
+    queries = log["queries"]
+    why = "; ".join(f"{n}: {e.get('reason')}" for n, e in list(queries.items())[:3])
+    return (
+        f"no query of {len(queries)} was localized ({why}{' ...' if len(queries) > 3 else ''}); "
+        f"{output} holds no pose and {log_path(output)} every query's reason: check that the "
+        "queries show the reference scene, or lower --min-inliers, raise --num, or pass "
+        "--fallback top1"
+    )
 
 
 def _run_log(output: Path) -> tuple[list[str] | None, list[str] | None]:

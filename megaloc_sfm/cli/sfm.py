@@ -182,7 +182,8 @@ def _body(args: argparse.Namespace) -> int:
     from ..colmap.reconstruction import MappingError
     from ..colmap.runner import glog_files_off
 
-    glog_files_off()  # pycolmap's log goes to the outputs folder alone (colmap.runner.ColmapLog)
+    # pycolmap's log goes to the outputs folder alone (colmap.runner.ColmapLog); -v: stderr too
+    glog_files_off()
     pycolmap.logging.alsologtostderr = bool(args.verbose)
     conf = conf_from_args(args)
     summary_path = args.outputs / sfm.SUMMARY_NAME
@@ -194,6 +195,7 @@ def _body(args: argparse.Namespace) -> int:
             image_list=args.image_list,
             weights=args.weights,
             overwrite=args.overwrite,
+            verbose=bool(args.verbose),
         )
     except MappingError:
         print(f"summary: {summary_path}")

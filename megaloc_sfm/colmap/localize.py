@@ -8,7 +8,6 @@ reference tracks, then pycolmap's LO-RANSAC absolute pose and its refinement.
 from __future__ import annotations
 
 import logging
-import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -16,11 +15,10 @@ from typing import Any
 import numpy as np
 import pycolmap
 import torch
-from tqdm import tqdm
-from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..config import ConfigError, merge_conf
 from ..errors import UserError
+from ..progress import Progress
 from . import features
 from .checks import boolean, groups, integer, number, writable_file
 from .folder_lock import reading_outputs
@@ -40,6 +38,7 @@ from .matching import match_sift
 from .queries import QueryCamera, camera_for_query, find_queries
 from .reconstruction import read_model, registered_names
 from .retrieval_stages import check_retrieval_conf
+from .runner import PycolmapStderr
 from .sfm_conf import check_features
 from .state import fingerprint
 
@@ -205,7 +204,8 @@ def localize_one(
         "params": [float(v) for v in camera.params],
     }
     if inliers < int(conf["min_inliers"]):
-        return {**out, "success": False, "reason": f"{inliers} inliers < {conf['min_inliers']}"}
+        why = f"{inliers} inliers < min_inliers {conf['min_inliers']}"
+        return {**out, "success": False, "reason": why}
     return {**out, "success": True, "cam_from_world": result["cam_from_world"]}
 
 
@@ -231,17 +231,19 @@ def _query(
                 "reason": reason}, None  # fmt: skip
     qcam = camera_for_query(path, w, h, listed, rec)
     res = localize_one(conf, xy, desc, qcam, retrieved, index)
-    logger.info("%s: intrinsics from %s, %s inliers, %s", name, qcam.source,
-                res.get("inliers", 0), "ok" if res["success"] else "failed")  # fmt: skip
+    logger.info("%s: intrinsics from %s, %s inliers, %s", name, qcam.source, res.get("inliers", 0),
+                "ok" if res["success"] else f"failed: {res['reason']}")  # fmt: skip
     kept = {k: v for k, v in res.items() if k != "cam_from_world"}
     return {"intrinsics": qcam.source, "keypoints": len(xy), **kept}, res.get("cam_from_world")
 
 
-def _console_loggers() -> list[logging.Logger]:
-    """The root logger when it has a console handler (the CLI's: its format is kept), else
-    none, so that a library caller's logging stays as it is."""
-    console = [h for h in logging.root.handlers if isinstance(h, logging.StreamHandler)]
-    return [logging.root] if any(h.stream in (sys.stdout, sys.stderr) for h in console) else []
+def _not_described(name: str, why: str) -> dict[str, Any]:
+    """The log entry of a query MegaLoc could not describe: no retrieval, so no pose (not
+    even ``fallback top1``'s)."""
+    reason = f"MegaLoc could not describe it: {why}"
+    logger.warning("%s: failed, %s", name, reason)
+    return {"retrieved": [], "scores": [], "intrinsics": None, "keypoints": 0,
+            "success": False, "inliers": 0, "reason": reason, "fallback": False}  # fmt: skip
 
 
 def main(
@@ -256,6 +258,7 @@ def main(
     weights: str | Path | None = None,
     model: Any | None = None,
     overwrite: bool = False,
+    verbose: bool = False,
 ) -> Path:
     """Localize ``queries`` (a folder, or an hloc query list) in ``reference``; returns ``output``.
 
@@ -268,6 +271,11 @@ def main(
     :func:`write_outputs`). While it reads a megaloc-sfm
     outputs folder (the model's, or the database's), that folder's lock is held
     shared: a megaloc-sfm rebuilding it refuses this run, and is refused by it.
+
+    A query that MegaLoc cannot describe or SIFT cannot run on (a damaged or unreadable
+    file) fails alone, its reason in the log; the others go on. Returns normally however
+    many queries were localized (the log's ``summary`` counts them). pycolmap prints only its
+    errors on stderr unless ``verbose`` (every message); its ``alsologtostderr`` is put back.
     """
     refuse_sfm_only(conf)  # before the merge: a clearer line than "unknown option"
     conf = merge_conf(default_conf, conf)
@@ -277,7 +285,7 @@ def main(
     if not overwrite:
         check_outputs_free(output)
     folders = [reference, reference.parent, *([Path(reference_db).parent] if reference_db else [])]
-    with reading_outputs(folders):
+    with reading_outputs(folders), PycolmapStderr(verbose):
         _localize(conf, reference, reference_images, queries, output, query_images=query_images,
                   reference_db=reference_db, weights=weights, model=model,
                   overwrite=overwrite)  # fmt: skip
@@ -311,6 +319,7 @@ def _localize(
 
     output.parent.mkdir(parents=True, exist_ok=True)
     q_cache = output.with_name(output.stem + "-queries-" + REF_DESCRIPTORS)
+    not_described: dict[str, str] = {}  # queries MegaLoc could not describe -> why
     db_desc, q_desc = describe_both(
         conf["descriptors"],
         reference,
@@ -322,16 +331,23 @@ def _localize(
         weights=weights,
         model=model,
         overwrite=overwrite,
+        query_failures=not_described,
     )
-    scores, idx = retrieve(q_desc, db_desc, int(conf["num"]))
+    row = {n: i for i, n in enumerate(n for n in qnames if n not in not_described)}
+    scores, idx = retrieve(q_desc, db_desc, int(conf["num"]))  # a row per described query
 
     index = ReferenceIndex(rec, db_path)
     extractor = features.make_extractor(feat)
     poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     log: dict[str, Any] = {}
     try:
-        with logging_redirect_tqdm(loggers=_console_loggers()):  # log lines above the bar
-            for qi, name in enumerate(tqdm(qnames, desc="localize", unit="query", disable=None)):
+        with Progress(len(qnames), "localize", "query", log=logger) as bar:  # logs above it
+            for name in qnames:
+                if name in not_described:
+                    log[name] = _not_described(name, not_described[name])
+                    bar.update()
+                    continue
+                qi = row[name]
                 retrieved = [db_names[j] for j in idx[qi]]
                 res, pose = _query(conf, (qdir, name), qlist.get(name), rec, index,
                                    (feat, extractor), retrieved)  # fmt: skip
@@ -344,6 +360,7 @@ def _localize(
                     R = np.asarray(pose.rotation.matrix())
                     poses[name] = (rotmat_to_quat(R), np.asarray(pose.translation, np.float64))
                 log[name] = entry
+                bar.update()
     finally:
         index.close()
 

@@ -186,12 +186,18 @@ def describe_both(
     weights: str | Path | None = None,
     model: Any | None = None,
     overwrite: bool = False,
+    query_failures: dict[str, str] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(reference descriptors [Nd, D], query descriptors [Nq, D])``, from current caches.
 
     The model is loaded once, and only when a cache lacks an image or holds a
     stale one. ``overwrite``: replace a file that this command did not create
     where it keeps a cache, when made with other settings (else ForeignCacheError).
+
+    A reference image MegaLoc cannot describe (unreadable, damaged) is an error (UserError
+    naming it): the reference is the map. So is a query's, unless ``query_failures`` is
+    given: then each such query goes into it (name -> reason, the reason naming the file)
+    and the query descriptors are the others', in ``query_names``' order.
     """
     from ..io.h5 import read_descriptors
 
@@ -204,7 +210,12 @@ def describe_both(
     ]
     net = LazyModel(desc, weights, model)
     for cache in caches:
-        _update(cache, conf, ident, net, overwrite)
+        failed = _update(cache, conf, ident, net, overwrite)
+        if failed and cache is caches[1] and query_failures is not None:
+            query_failures.update(failed)  # each fails alone: localize logs it
+            cache.names = [n for n in cache.names if n not in failed]
+        elif failed:
+            raise UserError(_not_described(cache, failed, reference=cache is caches[0]))
     got = [recorded_weights(c.path) for c in caches]
     if got[0] and got[1] and got[0] != got[1]:
         raise DescriptorMismatchError(
@@ -213,14 +224,33 @@ def describe_both(
             "reference was described with"
         )
     _, db = read_descriptors(caches[0].path, caches[0].names)
+    if not caches[1].names:  # every query failed: none was described
+        return db, np.zeros((0, db.shape[1]), np.float32)
     _, q = read_descriptors(caches[1].path, caches[1].names)
     return db, q
 
 
+def _not_described(cache: Cache, failed: Mapping[str, str], reference: bool) -> str:
+    """The one line saying which images of ``cache`` MegaLoc could not describe, and why."""
+    shown = "; ".join(f"{k}: {v}" for k, v in list(failed.items())[:3])
+    advice = (
+        "give --reference-images the folder the model was built from, with these files readable"
+        if reference
+        else "replace or remove these files, or pass a query list that names only the readable ones"
+    )
+    return (
+        f"MegaLoc could not describe {len(failed)} {'reference ' if reference else ''}image(s) "
+        f"of {cache.image_dir}: {shown}{' ...' if len(failed) > 3 else ''}; {advice}"
+    )
+
+
 def _update(
     cache: Cache, conf: Mapping[str, Any], ident: str | None, net: LazyModel, overwrite: bool
-) -> None:
-    """Bring one cache up to date (started anew when made otherwise: see the module notes)."""
+) -> dict[str, str]:
+    """Bring one cache up to date (started anew when made otherwise: see the module notes).
+
+    Returns the images MegaLoc could not describe (name -> reason), left out of the cache.
+    """
     from .. import extract
     from ..extract_io import IncompatibleFileError
 
@@ -231,7 +261,7 @@ def _update(
         _may_replace(cache.path, "; ".join(why), overwrite)
         logger.info("%s was made with other settings or weights: started anew", cache.path)
     elif _complete(cache):
-        return
+        return {}
     model, info = net.get()
 
     def run(fresh: bool) -> Any:
@@ -259,10 +289,4 @@ def _update(
         _may_replace(cache.path, "it holds descriptors of other weights", overwrite)
         logger.info("%s was made with other weights: started anew", cache.path)
         report = run(True)
-    if report.failed:
-        shown = "; ".join(f"{k}: {v}" for k, v in list(report.failed.items())[:3])
-        raise UserError(
-            f"MegaLoc could not describe {len(report.failed)} image(s) of {cache.image_dir}: "
-            f"{shown}{' ...' if len(report.failed) > 3 else ''}. Replace or remove these "
-            "files, or (queries) pass a query list that names only the readable ones"
-        )
+    return dict(report.failed)

@@ -128,6 +128,34 @@ class Runner:
         return info
 
 
+class PycolmapStderr:
+    """What pycolmap (glog) prints on stderr while the ``with`` block runs: every message
+    with ``verbose``, else errors only (with ``errors=False``, none but FATAL ones, which glog
+    always prints). The earlier ``alsologtostderr`` and ``stderrthreshold`` are put back on
+    leaving, error or not. (pycolmap's default, ``alsologtostderr`` True, prints every INFO
+    line: a library caller's terminal would fill with them.)"""
+
+    def __init__(self, verbose: bool = False, errors: bool = True) -> None:
+        self.verbose, self.errors = bool(verbose), bool(errors)
+        self._saved: tuple[bool, int] | None = None
+
+    def __enter__(self) -> PycolmapStderr:
+        glog = pycolmap.logging
+        if self._saved is None:
+            self._saved = (bool(glog.alsologtostderr), int(glog.stderrthreshold))
+        glog.alsologtostderr = self.verbose
+        if not self.verbose and not self.errors:
+            glog.stderrthreshold = max(self._saved[1], int(glog.FATAL))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._saved is not None:
+            also, threshold = self._saved
+            self._saved = None
+            pycolmap.logging.alsologtostderr = also
+            pycolmap.logging.stderrthreshold = threshold
+
+
 def glog_files_off() -> None:
     """Make pycolmap (glog) write no log file: by default it leaves one file per level in
     ``$TMPDIR`` (``<program>.<host>.<user>.log.<LEVEL>.<time>.<pid>``) each run. Its messages
@@ -149,13 +177,16 @@ class ColmapLog:
     pycolmap stage writes no log (no-op reruns leave none behind); each stage
     that runs records in its info the log it wrote to.
 
-    Creating it points pycolmap's log at ``outputs``; leaving the ``with`` block (or
-    :meth:`close`) gives the log back, error or not. glog cannot report where its log
-    went before, so it goes back to stderr alone (as ``pycolmap.logging.alsologtostderr``
-    and ``stderrthreshold`` say), with no log file, nor glog's per-level files in ``$TMPDIR``.
+    Creating it points pycolmap's log at ``outputs``; while it is open, pycolmap prints
+    nothing on stderr (its errors included: the log holds them, and megaloc-sfm's own error
+    line says what failed) unless ``verbose``, which prints every message there too. Leaving
+    the ``with`` block (or :meth:`close`) gives the log back, error or not, and puts back
+    the earlier ``pycolmap.logging.alsologtostderr`` and ``stderrthreshold``. glog cannot
+    report where its log went before, so it goes back to stderr alone (as those two say),
+    with no log file, nor glog's per-level files in ``$TMPDIR``.
     """
 
-    def __init__(self, outputs: Path) -> None:
+    def __init__(self, outputs: Path, verbose: bool = False) -> None:
         self.outputs = outputs
         self.before = set(outputs.glob(LOG_PREFIX + "*"))
         self.started = False
@@ -163,6 +194,7 @@ class ColmapLog:
         # pycolmap's own messages, if any, go there too (the INFO file holds every level)
         glog_files_off()
         pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(outputs / LOG_PREFIX))
+        self._stderr = PycolmapStderr(verbose, errors=False).__enter__()
 
     def __enter__(self) -> ColmapLog:
         return self
@@ -175,7 +207,10 @@ class ColmapLog:
         if not self.closed:
             self.closed = True
             # "" is glog's "no file for this level": the file is flushed and closed
-            pycolmap.logging.set_log_destination(pycolmap.logging.INFO, "")
+            try:
+                pycolmap.logging.set_log_destination(pycolmap.logging.INFO, "")
+            finally:
+                self._stderr.__exit__(None, None, None)
 
     def wrap(self, body: Callable[[], dict[str, Any]]) -> Callable[[], dict[str, Any]]:
         """``body``, run with the log started, its info naming the log (``LOG_INFO``)."""

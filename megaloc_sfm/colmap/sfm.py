@@ -28,7 +28,7 @@ from .checks import writable_folder
 from .descriptors_stage import descriptors_stage, needs_model
 from .folder_lock import LOCK_NAME, hold_outputs
 from .retrieval_stages import file_pairs, megaloc_pairs
-from .runner import RUN_RECORD, ColmapLog, OutputExistsError, Runner
+from .runner import RUN_RECORD, ColmapLog, OutputExistsError, PycolmapStderr, Runner
 from .sfm_conf import RETRIEVALS, check_conf, default_conf, mapping_settings, pairs_name
 from .sfm_summary import DATABASE_NAME, PLOT_NAME, SFM_NAME, SUMMARY_NAME, finish
 from .state import STATE_NAME, file_signature, fingerprint
@@ -152,12 +152,18 @@ def main(
     weights: str | Path | None = None,
     model: Any | None = None,
     overwrite: bool = False,
+    verbose: bool = False,
 ) -> Path:
     """Build a model of ``images`` in ``outputs``; returns ``outputs / "sfm"``.
 
     Everything is checked before anything is written; then the run holds the
     folder's lock (:mod:`.folder_lock`) to its end, so that a second run on the
     same folder is refused instead of rebuilding the database under the first.
+
+    pycolmap's messages go to the ``pycolmap-<time>.<pid>`` log in ``outputs`` and, with
+    ``verbose``, to stderr too (without, stderr gets none of them, but for an error of the
+    checks before the log opens); its ``pycolmap.logging.alsologtostderr`` and
+    ``stderrthreshold`` are as they were when this returns or raises.
 
     Raises:
         MappingError: no model, or fewer than ``min_registered`` images
@@ -168,11 +174,26 @@ def main(
         FolderBusyError: another megaloc-sfm writes ``outputs`` (or a
             megaloc-localize reads its model).
     """
+    with PycolmapStderr(verbose):
+        return _main(conf, Path(images), Path(outputs), image_list, weights, model, overwrite,
+                     verbose)  # fmt: skip
+
+
+def _main(
+    conf: Mapping[str, Any] | None,
+    images: Path,
+    outputs: Path,
+    image_list: Path | Sequence[str] | None,
+    weights: str | Path | None,
+    model: Any | None,
+    overwrite: bool,
+    verbose: bool,
+) -> Path:
+    """:func:`main`'s work, pycolmap's stderr set."""
     conf = merge_conf(default_conf, conf)
     check_conf(conf)
     if conf["pairs_file"] is not None:  # saved absolute: config.yaml reruns from anywhere
         conf["pairs_file"] = str(Path(conf["pairs_file"]).absolute())
-    images, outputs = Path(images), Path(outputs)
     writable_folder(outputs, "--outputs")
     names = scan_images(images, outputs, image_list)
     features.check_decodable(images, names)  # a WebP would fail SIFT after the descriptors
@@ -182,7 +203,8 @@ def main(
         if checked.run.state.changed():  # a run that just ended wrote the folder: check again
             logger.info("%s changed while this run checked it: checking again", outputs)
             checked = _check(conf, images, outputs, names, weights, model, overwrite)
-        with ColmapLog(outputs) as log:  # started by the first pycolmap stage that runs, if any
+        # the log: started by the first pycolmap stage that runs, if any
+        with ColmapLog(outputs, verbose) as log:
             return _stages(conf, images, outputs, names, checked, weights, model, log)
 
 

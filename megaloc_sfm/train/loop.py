@@ -254,8 +254,7 @@ class _Run:
         self.saved = 0  # the iteration of the last checkpoint
 
     def train(self, sources, val, transform, loss_fn: MultiSimilarity, step: int, best) -> None:
-        from tqdm import tqdm
-
+        from ..progress import Progress
         from .data import SubBatches, loader, resolve_workers
         from .trainable import forward_train
 
@@ -281,15 +280,9 @@ class _Run:
         model.train()
         transform.train()
         t0, first, self.saved = time.perf_counter(), step, step
-        bar = tqdm(
-            range(step, tc["iterations"]),
-            initial=step,
-            total=tc["iterations"],
-            disable=None if info.is_main else True,
-            desc="train",
-        )
+        bar = Progress(tc["iterations"], "train", "it", info.is_main, log=logger, initial=step)
         try:
-            for step in bar:
+            for step in range(first, tc["iterations"]):
                 torch.manual_seed(iteration_seed(conf["seed"], step, info.rank))
                 self.opt.zero_grad(set_to_none=True)
                 try:
@@ -317,6 +310,7 @@ class _Run:
                 self.sched.step()
                 if info.is_main:
                     bar.set_postfix(loss=f"{loss:.4f}", mined=f"{mined:.2f}")
+                    bar.update()  # a log line now and then off a terminal
                     last = done == tc["iterations"]
                     if done % tc["log_every"] == 0 or last or done == 1:
                         rec = {
@@ -339,6 +333,7 @@ class _Run:
                         self._save(done, best)
                 dist.barrier()
         finally:
+            bar.close()  # the console log handlers back
             if writer is not None:
                 writer.close()
 
