@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import shutil
 import socket
@@ -267,3 +268,24 @@ def torchrun_env(tmp: Path, **extra: str) -> dict[str, str]:
     (torch makes them in $TMPDIR and leaves them), one thread per process."""
     (tmp / "tmpdir").mkdir(parents=True, exist_ok=True)
     return {**os.environ, "TMPDIR": str(tmp / "tmpdir"), "OMP_NUM_THREADS": "1", **extra}
+
+
+class Terminal(io.StringIO):
+    """A stderr that says it is a terminal, so that tqdm draws its bar there."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def cli_logging(monkeypatch: pytest.MonkeyPatch, stream: io.StringIO) -> None:
+    """The CLIs' log handler (cli.common.setup_logging) writing to ``stream`` as stderr."""
+    import logging
+    import sys
+
+    from megaloc_sfm.cli import common
+
+    monkeypatch.setattr(sys, "stderr", stream)
+    monkeypatch.setattr(logging.root, "handlers", [])
+    monkeypatch.setattr(logging.root, "level", logging.root.level)
+    monkeypatch.setenv("HF_HUB_VERBOSITY", "error")
+    common.setup_logging()

@@ -7,15 +7,13 @@ import json
 import logging
 import re
 import shutil
-import sys
 from pathlib import Path
 
 import pycolmap
 import pytest
-from conftest import PYCOLMAP_THREADS, copy_images
+from conftest import PYCOLMAP_THREADS, Terminal, cli_logging, copy_images
 from PIL import Image
 
-from megaloc_sfm.cli import common
 from megaloc_sfm.colmap import localize, sfm
 from megaloc_sfm.colmap.pose_eval import read_poses
 
@@ -75,22 +73,6 @@ def test_an_unreadable_query_fails_alone(
     assert entry["fallback"] is True and "a.webp" in read_poses(out2)
 
 
-class _Terminal(io.StringIO):
-    """A stderr that says it is a terminal, so that tqdm draws its bar there."""
-
-    def isatty(self) -> bool:
-        return True
-
-
-def _cli_logging(monkeypatch: pytest.MonkeyPatch, stream: io.StringIO) -> None:
-    """The CLI's own log handler (cli.common.setup_logging) on ``stream`` as stderr."""
-    monkeypatch.setattr(sys, "stderr", stream)
-    monkeypatch.setattr(logging.root, "handlers", [])
-    monkeypatch.setattr(logging.root, "level", logging.root.level)
-    monkeypatch.setenv("HF_HUB_VERBOSITY", "error")
-    common.setup_logging()
-
-
 @pytest.mark.parametrize("terminal", [False, True])
 def test_progress_and_log_lines_do_not_mix(
     reference: Path,
@@ -101,8 +83,8 @@ def test_progress_and_log_lines_do_not_mix(
     terminal: bool,
 ) -> None:
     qdir = _queries(tmp_path / "q", data_dir, webp=False)
-    stream = _Terminal() if terminal else io.StringIO()
-    _cli_logging(monkeypatch, stream)
+    stream = Terminal() if terminal else io.StringIO()
+    cli_logging(monkeypatch, stream)
     out = tmp_path / "poses.txt"
     images = data_dir / "lund" / "images"
     localize.main(CONF, reference / "sfm", images, qdir, out, model=fill_rule_model)

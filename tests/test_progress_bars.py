@@ -14,20 +14,13 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import Terminal, cli_logging
 
 from megaloc_sfm import progress
-from megaloc_sfm.cli import common
 from megaloc_sfm.progress import Progress
 from megaloc_sfm.retrieval import topk
 
 LOG_LINE = re.compile(r"\[\d\d:\d\d:\d\d megaloc_sfm\.[\w.]+ (INFO|WARNING|ERROR)\] ")
-
-
-class Terminal(io.StringIO):
-    """A stderr that says it is a terminal, so that tqdm draws its bar there."""
-
-    def isatty(self) -> bool:
-        return True
 
 
 class OutStream(io.StringIO):
@@ -38,15 +31,6 @@ class OutStream(io.StringIO):
 
 
 OutStream.__module__ = "ipykernel.iostream"
-
-
-def cli_logging(monkeypatch: pytest.MonkeyPatch, stream: io.StringIO) -> None:
-    """The CLIs' log handler (cli.common.setup_logging) writing to ``stream`` as stderr."""
-    monkeypatch.setattr(sys, "stderr", stream)
-    monkeypatch.setattr(logging.root, "handlers", [])
-    monkeypatch.setattr(logging.root, "level", logging.root.level)
-    monkeypatch.setenv("HF_HUB_VERBOSITY", "error")
-    common.setup_logging()
 
 
 def pieces(text: str) -> list[str]:

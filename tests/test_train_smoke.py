@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import Terminal
 from safetensors.torch import load_file
 
 from megaloc_sfm.train import toydata
@@ -231,13 +232,6 @@ def test_train_cli_errors(tmp_path, train_data, capsys):
     assert code == 1 and "places per sub-batch" in capsys.readouterr().err
 
 
-class _Terminal(io.StringIO):
-    """A stderr that says it is a terminal, so that tqdm draws its bar there."""
-
-    def isatty(self) -> bool:
-        return True
-
-
 def _train_logged(monkeypatch, stream: io.StringIO, tmp: Path, data, weights: Path) -> str:
     """megaloc-train for 2 iterations (no validation) with its log on ``stream``; the text."""
     conf = yaml.safe_load(_config(tmp, data, weights).read_text())
@@ -259,7 +253,7 @@ def test_train_progress_on_a_terminal_and_in_a_log(
 ):
     from megaloc_sfm import progress
 
-    text = _train_logged(monkeypatch, _Terminal(), tmp_path, train_data, fill_rule_weights)
+    text = _train_logged(monkeypatch, Terminal(), tmp_path, train_data, fill_rule_weights)
     shown = [s for line in text.split("\n") for s in line.split("\r")]
     saved = [s for s in shown if "saved" in s]
     assert saved and all(LOG_LINE.match(s) for s in saved), text  # not glued to the bar
