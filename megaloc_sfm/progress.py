@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import threading
 import time
 from types import TracebackType
 from typing import TextIO
@@ -41,58 +42,70 @@ def under_ipython_kernel(stream: TextIO | None = None) -> bool:
     return type(shell).__name__ == "ZMQInteractiveShell"
 
 
-class _AboveBar(logging.StreamHandler):
-    """A console handler's stand-in while a bar is drawn: each record via ``tqdm.write``."""
+class _AboveBars:
+    """A console stream's stand-in while bars are drawn: each write goes through
+    ``tqdm.write``, which clears the bars, writes and draws them again."""
 
-    def __init__(self, original: logging.StreamHandler, bar_class: type[tqdm]) -> None:
-        super().__init__(original.stream)
-        self.original, self.bar_class = original, bar_class
-        self.setLevel(original.level)
-        self.setFormatter(original.formatter)
-        for f in original.filters:
-            self.addFilter(f)
+    def __init__(self, stream: TextIO, bar_class: type[tqdm]) -> None:
+        self.stream, self.bar_class = stream, bar_class
 
-    def emit(self, record: logging.LogRecord) -> None:
-        try:
-            self.bar_class.write(self.format(record), file=self.stream)
-            self.flush()
-        except RecursionError:
-            raise
-        except Exception:
-            self.handleError(record)
+    def write(self, text: str) -> int:
+        self.bar_class.write(text, file=self.stream, end="")
+        return len(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
+_console_lock = threading.Lock()
+_bars_drawn = 0  # bars open now, in every thread
+_redirected: list[tuple[logging.StreamHandler, TextIO]] = []  # (handler, its own stream)
+_last_resort: logging.Handler | None = None  # logging.lastResort while bars are drawn
 
 
 def _is_console(handler: logging.Handler) -> bool:
     return (
         isinstance(handler, logging.StreamHandler)
-        and not isinstance(handler, (logging.FileHandler, _AboveBar))
-        and handler.stream in (sys.stdout, sys.stderr)
+        and not isinstance(handler, logging.FileHandler)
+        and getattr(handler, "stream", None) in (sys.stdout, sys.stderr)
     )
 
 
-def _redirect_console(bar_class: type[tqdm]) -> list[_AboveBar]:
-    """Swap the root logger's console handlers (and ``logging.lastResort``, which prints
-    warnings where no handler is set up) for :class:`_AboveBar` ones; return those."""
-    root = logging.getLogger()
-    swapped = [_AboveBar(h, bar_class) if _is_console(h) else h for h in root.handlers]
-    root.handlers = swapped
-    out = [h for h in swapped if isinstance(h, _AboveBar)]
-    last = logging.lastResort
-    if isinstance(last, logging.StreamHandler) and not isinstance(last, _AboveBar):
-        logging.lastResort = _AboveBar(last, bar_class)
-        out.append(logging.lastResort)
-    return out
+def _redirect_console(bar_class: type[tqdm]) -> None:
+    """With the first bar drawn, the root logger's console handlers (the same objects: their
+    level, format, filters and own ``emit`` are kept) write through :class:`_AboveBars`, and
+    so does Python's ``logging.lastResort`` (warnings where no handler is set up)."""
+    global _bars_drawn, _last_resort
+    with _console_lock:
+        _bars_drawn += 1
+        if _bars_drawn > 1:
+            return
+        for h in logging.getLogger().handlers:
+            if _is_console(h):
+                _redirected.append((h, h.stream))
+                h.setStream(_AboveBars(h.stream, bar_class))  # type: ignore[arg-type]
+        last = logging.lastResort
+        if last is not None:
+            _last_resort = last
+            stand_in = logging.StreamHandler(_AboveBars(sys.stderr, bar_class))  # type: ignore[arg-type]
+            stand_in.setLevel(last.level)
+            logging.lastResort = stand_in
 
 
-def _restore_console(swapped: list[_AboveBar]) -> None:
-    """Put back the handlers that :func:`_redirect_console` replaced (where they still are)."""
-    if not swapped:
-        return
-    root = logging.getLogger()
-    back = {id(h): h.original for h in swapped}
-    root.handlers = [back.get(id(h), h) for h in root.handlers]
-    if id(logging.lastResort) in back:
-        logging.lastResort = back[id(logging.lastResort)]
+def _restore_console() -> None:
+    """With the last bar closed, every console handler gets its own stream back (unless it
+    was given another one meanwhile), and ``logging.lastResort`` is Python's again."""
+    global _bars_drawn, _last_resort
+    with _console_lock:
+        _bars_drawn -= 1
+        if _bars_drawn > 0:
+            return
+        for h, stream in _redirected:
+            if isinstance(h.stream, _AboveBars):
+                h.setStream(stream)
+        _redirected.clear()
+        if _last_resort is not None:
+            logging.lastResort, _last_resort = _last_resort, None
 
 
 class Progress:
@@ -129,7 +142,9 @@ class Progress:
         self.every_s = float(every_s)
         self.log = log or logger
         self._start = self._last = time.monotonic()
-        self._swapped = [] if self.bar.disable else _redirect_console(bar_class)
+        self._redirected = not self.bar.disable
+        if self._redirected:
+            _redirect_console(bar_class)
 
     def set_postfix(self, **fields: str) -> None:
         """Show ``key=value`` fields after the count (drawn at the next update)."""
@@ -158,8 +173,9 @@ class Progress:
         try:
             self.bar.close()
         finally:
-            _restore_console(self._swapped)
-            self._swapped = []
+            if self._redirected:
+                self._redirected = False
+                _restore_console()
 
     def __enter__(self) -> Progress:
         return self

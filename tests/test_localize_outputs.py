@@ -222,3 +222,20 @@ def test_a_run_that_poses_no_query_exits_1_after_writing_its_outputs(
 
     assert run("--overwrite") == 0  # --fallback top1: two poses, none localized
     assert sorted(pe.read_poses(out / "poses.txt")) == sorted(PHOTOS)
+
+
+def test_the_no_pose_error_advises_what_can_help(tmp_path: Path) -> None:
+    """Unreadable queries: replace the files (no setting helps); otherwise the settings, and
+    --fallback top1 only when it was not given."""
+    from megaloc_sfm.cli.localize import _unposed_line
+
+    def log(fallback: str, *reasons: str) -> dict:
+        queries = {f"q{i}.jpg": {"reason": r} for i, r in enumerate(reasons)}
+        return {"queries": queries, "summary": {"fallback": fallback}}
+
+    out = tmp_path / "poses.txt"
+    unread = log("top1", "MegaLoc could not describe it: cannot read image", "SIFT could not run")
+    assert "replace those files with readable JPEG or PNG" in _unposed_line(out, unread)
+    weak = log("none", "6 inliers < min_inliers 12", "SIFT could not run: x")
+    assert _unposed_line(out, weak).endswith("raise --num, or pass --fallback top1")
+    assert "--fallback" not in _unposed_line(out, log("top1", "RANSAC found no pose"))

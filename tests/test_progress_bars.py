@@ -59,7 +59,8 @@ def test_log_lines_go_above_a_terminal_bar(monkeypatch: pytest.MonkeyPatch, tmp_
     handlers = list(logging.root.handlers)
     log = logging.getLogger("megaloc_sfm.demo")
     with Progress(4, "work", "img") as bar:
-        assert to_file in logging.root.handlers and console not in logging.root.handlers
+        assert logging.root.handlers == handlers  # the same objects, their stream set aside
+        assert console.stream is not stream and to_file.stream.name.endswith("run.log")
         for i in range(4):
             bar.update()
             log.warning("image %d: cannot read it", i)
@@ -77,6 +78,37 @@ def test_log_lines_go_above_a_terminal_bar(monkeypatch: pytest.MonkeyPatch, tmp_
     with pytest.raises(RuntimeError), Progress(2, "work"):
         raise RuntimeError("stop")
     assert logging.root.handlers == handlers  # given back after an exception too
+
+
+def test_a_users_handler_keeps_its_own_emit_and_bars_nest(monkeypatch: pytest.MonkeyPatch):
+    """A handler subclass still runs its own emit above the bar; an inner bar (or one of
+    another thread) that closes first leaves the outer one's lines above it; a handler the
+    user removes during a bar stays removed."""
+    stream = Terminal()
+    monkeypatch.setattr(sys, "stderr", stream)
+
+    class Counting(logging.StreamHandler):
+        count = 0
+
+        def emit(self, record: logging.LogRecord) -> None:
+            Counting.count += 1
+            super().emit(record)
+
+    mine, other = Counting(sys.stderr), logging.StreamHandler(sys.stderr)
+    monkeypatch.setattr(logging.root, "handlers", [mine, other])
+    log = logging.getLogger("megaloc_sfm.demo")
+    log.warning("before")
+    with Progress(3, "outer") as outer:
+        outer.update()
+        with Progress(2, "inner") as inner:
+            inner.update(2)
+        logging.root.removeHandler(other)
+        log.warning("after the inner bar")
+        outer.update(2)
+    assert Counting.count == 2
+    assert logging.root.handlers == [mine] and mine.stream is stream and other.stream is stream
+    line = [s for s in pieces(stream.getvalue()) if "after the inner" in s]
+    assert line == ["after the inner bar"], stream.getvalue()  # once (other is gone), alone
 
 
 def test_without_log_handlers_warnings_go_above_the_bar(monkeypatch: pytest.MonkeyPatch) -> None:

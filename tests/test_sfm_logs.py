@@ -130,3 +130,18 @@ def test_pycolmap_warnings_go_to_the_outputs_log_alone(tmp_path: Path) -> None:
     assert message not in glog_text(elsewhere)
     (log,) = out.glob("pycolmap-*")
     assert log.read_text().count(message) == 2
+
+
+def test_pycolmap_work_from_python_leaves_no_glog_file(tmp_path: Path) -> None:
+    """sfm.main and localize.main run pycolmap under PycolmapStderr, which turns glog's
+    per-level files off too: a library caller's $TMPDIR gets none."""
+    from megaloc_sfm.colmap.runner import PycolmapStderr, glog_files_off
+
+    glog_elsewhere(tmp_path / "elsewhere")
+    message = f"megaloc-sfm test warning {uuid.uuid4().hex}"
+    try:
+        with PycolmapStderr():
+            pycolmap.logging.warning(message)
+    finally:
+        glog_files_off()
+    assert message not in glog_text(tmp_path / "elsewhere")

@@ -169,12 +169,21 @@ def _unposed_line(output: Path, log: dict[str, Any]) -> str:
     from ..colmap.localize import log_path
 
     queries = log["queries"]
-    why = "; ".join(f"{n}: {e.get('reason')}" for n, e in list(queries.items())[:3])
+    reasons = [str(e.get("reason")) for e in queries.values()]
+    why = "; ".join(f"{n}: {r}" for n, r in list(zip(queries, reasons, strict=True))[:3])
+    unread = ("MegaLoc could not describe it", "SIFT could not run")
+    if all(r.startswith(unread) for r in reasons):  # neither a setting nor a fallback helps
+        advice = "replace those files with readable JPEG or PNG images"
+    else:
+        advice = "check that the queries show the reference scene, or lower --min-inliers, "
+        advice += (
+            "raise --num"
+            if log["summary"].get("fallback") == "top1"
+            else ("raise --num, or pass --fallback top1")
+        )
     return (
         f"no query of {len(queries)} was localized ({why}{' ...' if len(queries) > 3 else ''}); "
-        f"{output} holds no pose and {log_path(output)} every query's reason: check that the "
-        "queries show the reference scene, or lower --min-inliers, raise --num, or pass "
-        "--fallback top1"
+        f"{output} holds no pose and {log_path(output)} every query's reason: {advice}"
     )
 
 

@@ -133,13 +133,16 @@ class PycolmapStderr:
     with ``verbose``, else errors only (with ``errors=False``, none but FATAL ones, which glog
     always prints). The earlier ``alsologtostderr`` and ``stderrthreshold`` are put back on
     leaving, error or not. (pycolmap's default, ``alsologtostderr`` True, prints every INFO
-    line: a library caller's terminal would fill with them.)"""
+    line: a library caller's terminal would fill with them.) Entering it also turns glog's
+    per-level files in ``$TMPDIR`` off for the process (:func:`glog_files_off`): enter it
+    before pointing pycolmap's log at a file, as :class:`ColmapLog` does."""
 
     def __init__(self, verbose: bool = False, errors: bool = True) -> None:
         self.verbose, self.errors = bool(verbose), bool(errors)
         self._saved: tuple[bool, int] | None = None
 
     def __enter__(self) -> PycolmapStderr:
+        glog_files_off()  # glog cannot say where its files went before: they stay off
         glog = pycolmap.logging
         if self._saved is None:
             self._saved = (bool(glog.alsologtostderr), int(glog.stderrthreshold))
@@ -192,9 +195,8 @@ class ColmapLog:
         self.started = False
         self.closed = False
         # pycolmap's own messages, if any, go there too (the INFO file holds every level)
-        glog_files_off()
+        self._stderr = PycolmapStderr(verbose, errors=False).__enter__()  # glog's files off
         pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(outputs / LOG_PREFIX))
-        self._stderr = PycolmapStderr(verbose, errors=False).__enter__()
 
     def __enter__(self) -> ColmapLog:
         return self
