@@ -56,6 +56,11 @@ class _AboveBars:
     def flush(self) -> None:
         self.stream.flush()
 
+    def __getattr__(self, name: str) -> object:  # isatty, encoding, fileno...: the stream's
+        if name == "stream":  # not set yet (a copy being made)
+            raise AttributeError(name)
+        return getattr(self.stream, name)
+
 
 _console_lock = threading.Lock()
 _bars_drawn = 0  # bars open now, in every thread

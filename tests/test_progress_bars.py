@@ -61,6 +61,7 @@ def test_log_lines_go_above_a_terminal_bar(monkeypatch: pytest.MonkeyPatch, tmp_
     with Progress(4, "work", "img") as bar:
         assert logging.root.handlers == handlers  # the same objects, their stream set aside
         assert console.stream is not stream and to_file.stream.name.endswith("run.log")
+        assert console.stream.isatty()  # a colouring handler still sees its terminal
         for i in range(4):
             bar.update()
             log.warning("image %d: cannot read it", i)
