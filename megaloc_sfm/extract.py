@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from .config import ConfigError
+from .devices import available_cpus
 from .extract_conf import (
     confs,
     default_conf,
@@ -52,7 +53,6 @@ from .extract_env import (
     fingerprint,
     pick_device,
     shard_from_env,
-    usable_cpus,
 )
 from .extract_io import (
     HINT,
@@ -275,7 +275,7 @@ def _extract(
     ``fingerprints``: name -> ``(size, mtime_ns)`` of its file, recorded with the descriptor.
     """
     workers = min(int(conf["num_workers"]), len(todo))
-    cpus = usable_cpus()
+    cpus = available_cpus()
     if workers > cpus:  # torch warns (twice) and the extra workers only compete for the cores
         logger.info("num_workers %d > the %d CPU(s) this process may use: %d", workers, cpus, cpus)
         workers = cpus

@@ -72,7 +72,7 @@ def test_a_wrapper_in_training_mode_leaves_its_model_in_eval_mode(
 
 
 def test_workers_are_capped_at_the_usable_cpus(photos, tmp_path, fill_rule_model, monkeypatch):
-    monkeypatch.setattr(extract, "usable_cpus", lambda: 1)
+    monkeypatch.setattr(extract, "available_cpus", lambda: 1)
     conf = {**extract.get_conf(PRESET), "num_workers": 3}
     with pytest.MonkeyPatch.context() as m:
         seen: list[int] = []

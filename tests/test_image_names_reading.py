@@ -141,14 +141,34 @@ def test_validation_input_is_megaloc_evals(tmp_path: Path, data_dir: Path, rotat
         assert torch.equal(model.inputs[0], evals), size
 
 
-def test_validation_recall_is_megaloc_evals(
-    tmp_path: Path, data_dir: Path, fill_rule_model
-) -> None:
-    """The recall validation reports on val.root is the one megaloc-eval reports there."""
+def _validation_and_eval(
+    root: Path, ground_truth: str | None, tmp_path: Path, model: torch.nn.Module
+) -> tuple[dict, dict]:
+    """Training's validation on ``root`` (ref/ and query/, 168 px) and megaloc-eval's there:
+    ``(validation recalls, megaloc-eval result)``."""
     from megaloc_sfm.evaluate import evaluate
     from megaloc_sfm.train.options import normalise
     from megaloc_sfm.train.validate import ValidationSet
 
+    val = {"root": str(root), "image_size": 168}
+    if ground_truth is not None:
+        val["ground_truth"] = ground_truth
+    recalls = ValidationSet(normalise({"val": val})["val"]).evaluate(model, torch.device("cpu"))
+    ev = evaluate(
+        {"extract": "megaloc-168", "extract_overrides": {"device": "cpu", "num_workers": 0}},
+        root / "ref",
+        root / "query",
+        ground_truth=root / (ground_truth or "ground_truth.txt"),
+        cache_dir=tmp_path / "cache",
+        model=model,
+    )
+    return recalls, ev
+
+
+def test_validation_recall_is_megaloc_evals(
+    tmp_path: Path, data_dir: Path, fill_rule_model
+) -> None:
+    """The recall validation reports on val.root is the one megaloc-eval reports there."""
     corridor = data_dir / "corridor"
     root = tmp_path / "val"
     (root / "ref").mkdir(parents=True)
@@ -157,16 +177,7 @@ def test_validation_recall_is_megaloc_evals(
         shutil.copy(corridor / "ref" / f"{i:07d}.jpg", root / "ref")
         shutil.copy(corridor / "query" / f"{i + 1:07d}.jpg", root / "query")
     shutil.copy(corridor / "ground_truth.txt", root)
-    conf = normalise({"val": {"root": str(root), "image_size": 168}})["val"]
-    recalls = ValidationSet(conf).evaluate(fill_rule_model, torch.device("cpu"))
-    ev = evaluate(
-        {"extract": "megaloc-168", "extract_overrides": {"device": "cpu", "num_workers": 0}},
-        root / "ref",
-        root / "query",
-        ground_truth=root / "ground_truth.txt",
-        cache_dir=tmp_path / "cache",
-        model=fill_rule_model,
-    )
+    recalls, ev = _validation_and_eval(root, None, tmp_path, fill_rule_model)
     for n in (1, 5, 10):
         assert recalls[f"R@{n}"] == pytest.approx(ev["recall"][str(n)], abs=1e-3), n
 
@@ -177,10 +188,6 @@ def test_validation_leaves_a_query_out_of_its_own_ranking(
     """One folder as queries and database: each query would find itself first (R@1 0, or a
     trivial 100 when the ground truth lists it); megaloc-eval leaves it out, and so must
     validation, or best/ would be picked on a meaningless number."""
-    from megaloc_sfm.evaluate import evaluate
-    from megaloc_sfm.train.options import normalise
-    from megaloc_sfm.train.validate import ValidationSet
-
     root = tmp_path / "val"
     (root / "ref").mkdir(parents=True)
     frames = [f"{i:07d}.jpg" for i in range(0, 30, 2)]
@@ -191,16 +198,7 @@ def test_validation_leaves_a_query_out_of_its_own_ranking(
     lines = [" ".join(frames[max(0, i - 1) : i + 2]) for i in range(len(frames))]
     gt = "\n".join(f"{f} {g}" for f, g in zip(frames, lines, strict=True))
     (root / "gt.txt").write_text(gt + "\n")
-    conf = normalise({"val": {"root": str(root), "image_size": 168, "ground_truth": "gt.txt"}})
-    recalls = ValidationSet(conf["val"]).evaluate(fill_rule_model, torch.device("cpu"))
-    ev = evaluate(
-        {"extract": "megaloc-168", "extract_overrides": {"device": "cpu", "num_workers": 0}},
-        root / "ref",
-        root / "query",
-        ground_truth=root / "gt.txt",
-        cache_dir=tmp_path / "cache",
-        model=fill_rule_model,
-    )
+    recalls, ev = _validation_and_eval(root, "gt.txt", tmp_path, fill_rule_model)
     assert 0 < ev["recall"]["1"] < 100
     for n in (1, 5, 10):
         assert recalls[f"R@{n}"] == pytest.approx(ev["recall"][str(n)], abs=1e-3), n

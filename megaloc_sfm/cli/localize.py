@@ -100,14 +100,9 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _body(args: argparse.Namespace) -> int:
-    import pycolmap
-
     from ..colmap import localize, pose_eval
-    from ..colmap.runner import glog_files_off
     from ..errors import UserError
 
-    glog_files_off()  # pycolmap's messages: its errors on stderr (all with --verbose), no file
-    pycolmap.logging.alsologtostderr = bool(args.verbose)
     unposed: str | None = None  # the error of a run that posed no query
     if args.output is None:
         raise UserError("--output is required (the pose file to write)")

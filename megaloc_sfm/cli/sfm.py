@@ -176,15 +176,9 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _body(args: argparse.Namespace) -> int:
-    import pycolmap
-
     from ..colmap import sfm
     from ..colmap.reconstruction import MappingError
-    from ..colmap.runner import glog_files_off
 
-    # pycolmap's log goes to the outputs folder alone (colmap.runner.ColmapLog); -v: stderr too
-    glog_files_off()
-    pycolmap.logging.alsologtostderr = bool(args.verbose)
     conf = conf_from_args(args)
     summary_path = args.outputs / sfm.SUMMARY_NAME
     try:

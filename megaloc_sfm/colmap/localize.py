@@ -279,16 +279,18 @@ def main(
     """
     refuse_sfm_only(conf)  # before the merge: a clearer line than "unknown option"
     conf = merge_conf(default_conf, conf)
-    check_conf(conf, devices=model is None)
     reference, output = Path(reference), Path(output)
-    writable_file(output, "--output")
-    if not overwrite:
-        check_outputs_free(output)
-    folders = [reference, reference.parent, *([Path(reference_db).parent] if reference_db else [])]
-    with reading_outputs(folders), PycolmapStderr(verbose):
-        _localize(conf, reference, reference_images, queries, output, query_images=query_images,
-                  reference_db=reference_db, weights=weights, model=model,
-                  overwrite=overwrite)  # fmt: skip
+    with PycolmapStderr(verbose):  # pycolmap's option checks log too
+        check_conf(conf, devices=model is None)
+        writable_file(output, "--output")
+        if not overwrite:
+            check_outputs_free(output)
+        folders = [reference, reference.parent]
+        folders += [Path(reference_db).parent] if reference_db else []
+        with reading_outputs(folders):
+            _localize(conf, reference, reference_images, queries, output,
+                      query_images=query_images, reference_db=reference_db, weights=weights,
+                      model=model, overwrite=overwrite)  # fmt: skip
     return output
 
 

@@ -16,7 +16,6 @@ processes come back as data and are raised in the main process as one-line
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..devices import available_cpus as available_cpus  # re-exported: data.available_cpus
 from ..errors import UserError
 from .augment import resize_square
 from .datasets.base import DatasetError, TrainSource
@@ -136,14 +136,6 @@ class _Fetching(torch.utils.data.Dataset):
 
 
 DEFAULT_MAX_WORKERS = 4
-
-
-def available_cpus() -> int:
-    """CPUs this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
 
 
 def resolve_workers(requested: int | None, cap: int = DEFAULT_MAX_WORKERS) -> int:
