@@ -147,9 +147,9 @@ def config_path(name: str | Path) -> Path:
     if path.is_file():
         return path
     if path.parent == Path(".") and path.suffix in ("", ".yaml", ".yml"):
-        bundled = BUNDLED_DIR / f"{path.stem}.yaml"
-        if bundled.is_file():
-            return bundled
+        bundled_path = BUNDLED_DIR / f"{path.stem}.yaml"
+        if bundled_path.is_file():
+            return bundled_path
     bundled = bundled_configs()
     hint = f" (--config {path.stem} is the bundled one)" if path.stem in bundled else ""
     names = ", ".join(bundled) or "(none installed)"

@@ -75,8 +75,15 @@ def extract_conf(conf: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def descriptor_settings(ext_conf: Mapping[str, Any]) -> dict[str, Any]:
-    """The settings of ``ext_conf`` that change descriptors (all but :data:`SPEED_ONLY`)."""
-    return {k: v for k, v in ext_conf.items() if k not in SPEED_ONLY}
+    """The settings of ``ext_conf`` that change descriptors (all but :data:`SPEED_ONLY`),
+    the preprocessing as descriptor files record it (``extract_presets.recorded``: the
+    caches of earlier versions keep their names)."""
+    from .extract_presets import recorded
+
+    out = {k: v for k, v in ext_conf.items() if k not in SPEED_ONLY}
+    if isinstance(out.get("preprocessing"), Mapping):
+        out["preprocessing"] = recorded(dict(out["preprocessing"]))
+    return out
 
 
 def cache_path(

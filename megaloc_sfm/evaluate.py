@@ -214,8 +214,8 @@ def evaluate(
     import torch
 
     got = min(k + 1, len(db_names)) if num_own else k
-    scores, indices = topk(torch.from_numpy(q), torch.from_numpy(db), got)
-    indices, scores = drop_self(indices.numpy(), scores.numpy(), own, k)
+    top_scores, top_indices = topk(torch.from_numpy(q), torch.from_numpy(db), got)
+    indices, scores = drop_self(top_indices.numpy(), top_scores.numpy(), own, k)
     sel = np.arange(len(q_names)) if not skip else np.flatnonzero(has_pos)
     first = first_positive_rank(indices, positives)
     recall = recall_from_ranks(first[sel], ns)
@@ -246,7 +246,7 @@ def evaluate(
         from .io.pictures import clear_pictures, finish_pictures, start_pictures
         from .viz import picture_name, save_retrieval_rows
 
-        assert predictions_dir is not None
+        assert isinstance(predictions_dir, Path)  # made one above when pictures are asked for
         order = sel[first[sel] != 0] if pconf["failures_only"] else sel
         chosen = order[: int(pconf["num"])].tolist()
         clear_pictures(predictions_dir)  # the pictures an earlier run recorded, nothing else

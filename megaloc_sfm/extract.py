@@ -7,11 +7,12 @@ Presets (hloc style, each carrying its output name):
 - ``megaloc-max<N>``: aspect ratio kept, long side N (hloc's ``resize_max``;
   images are only shrunk unless ``resize_force``), both sides rounded to
   multiples of 14.
+- ``<preset>-fast`` (e.g. ``megaloc-fast``): the same sizes, faster for large photos
+  (``preprocessing.resize_uint8`` and ``jpeg_draft``; not bit-identical).
 
-Resizing is bilinear and antialiased, on the RGB image converted to float in
-[0, 1], followed by ImageNet normalisation. The file layout, attributes and
-crash-safety are described in :mod:`megaloc_sfm.io.h5` and
-:mod:`megaloc_sfm.extract_io`.
+Resizing is bilinear and antialiased on the RGB image in float [0, 1] (on the
+8-bit image with ``resize_uint8``), then ImageNet normalisation. The file layout,
+attributes and crash-safety: :mod:`megaloc_sfm.io.h5`, :mod:`megaloc_sfm.extract_io`.
 
 Several processes (``torchrun``): with ``RANK``/``WORLD_SIZE`` set (or
 ``shard=(rank, world_size)``), a process takes ``images[rank::world_size]`` of
@@ -39,6 +40,7 @@ from .extract_conf import (
     confs,
     default_conf,
     get_conf,
+    load_image,
     preprocess,
     target_size,
 )
@@ -65,7 +67,7 @@ from .extract_io import (
 )
 from .extract_plan import fold_left_journal, foreign_entries, pending, plan
 from .io.h5 import list_names, read_attrs, read_fingerprints
-from .io.images import ImageReadError, list_images, read_image
+from .io.images import ImageReadError, list_images
 from .io.pixels import max_pixels
 from .progress import Progress
 
@@ -76,6 +78,7 @@ __all__ = [
     "confs",
     "default_conf",
     "get_conf",
+    "load_image",
     "main",
     "pending",
     "preprocess",
@@ -120,10 +123,10 @@ class ImageDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> tuple[str, torch.Tensor | None, tuple[int, int], str]:
         name = self.names[i]
         try:
-            img = read_image(self.root / name, exif_orientation=self.prep["exif_orientation"])
+            tensor, size = load_image(self.root / name, self.prep)
         except ImageReadError as err:
             return name, None, (0, 0), str(err)
-        return name, preprocess(img, self.prep), (img.shape[1], img.shape[0]), ""
+        return name, tensor, size, ""
 
 
 def _worker_init(_: int) -> None:

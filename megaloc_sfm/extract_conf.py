@@ -11,6 +11,7 @@ import copy
 import math
 import re
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,8 @@ import torch.nn.functional as F
 from .config import ConfigError, merge_conf
 from .devices import check_device_name
 from .extract_env import PRECISIONS
-from .extract_presets import _max, _square, confs, default_conf
+from .extract_presets import _fast, _max, _square, confs, default_conf
+from .io.pixels import read_image_reduced
 from .models import MODELS
 from .models.megaloc import IMAGENET_MEAN, IMAGENET_STD, PATCH
 
@@ -29,19 +31,22 @@ MIN_SIDE = 9 * PATCH  # 126: the smallest square side (9x9 = 81 patches) and lon
 
 
 def get_conf(conf: str | Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """A preset by name (any ``megaloc-<N>``/``megaloc-max<N>``), or a dict merged strictly."""
+    """A preset by name (any ``megaloc-<N>``/``megaloc-max<N>``, each with a ``-fast``
+    variant), or a dict merged strictly."""
     if conf is None:
         return copy.deepcopy(default_conf)
     if isinstance(conf, str):
         if conf in confs:
             return copy.deepcopy(confs[conf])
-        m = re.fullmatch(r"megaloc-(max)?(\d+)", conf)
+        m = re.fullmatch(r"megaloc-(max)?(\d+)(-fast)?", conf)
         if not m:
             raise ConfigError(
                 f"unknown preset '{conf}'; known: {', '.join(confs)} (or megaloc-<N>, "
-                "megaloc-max<N>)"
+                "megaloc-max<N>, each also with -fast)"
             )
         out = _max(int(m.group(2))) if m.group(1) else _square(int(m.group(2)))
+        if m.group(3):
+            out = _fast(out)
     else:
         out = merge_conf(default_conf, conf)
     validate(out)
@@ -75,6 +80,12 @@ def validate(conf: Mapping[str, Any]) -> None:
             f"preprocessing.interpolation {p['interpolation']!r} is not supported; use one of "
             f"{', '.join(INTERPOLATIONS)}"
         )
+    if p["resize_uint8"] and p["interpolation"] not in UINT8_INTERPOLATIONS:
+        raise ConfigError(
+            f"preprocessing.resize_uint8 works with interpolation "
+            f"{' or '.join(UINT8_INTERPOLATIONS)}, not {p['interpolation']!r}; set "
+            "preprocessing.resize_uint8=false for it"
+        )
     if conf["precision"] not in PRECISIONS:
         raise ConfigError(
             f"precision must be one of {', '.join(PRECISIONS)}, not {conf['precision']!r}"
@@ -83,6 +94,9 @@ def validate(conf: Mapping[str, Any]) -> None:
 
 #: interpolation modes of ``torch.nn.functional.interpolate`` that the resizing accepts
 INTERPOLATIONS = ("bilinear", "bicubic", "area", "nearest")
+#: the one that ``preprocessing.resize_uint8`` runs on 8-bit pixels (within 1/255 of the
+#: float resize; bicubic's overshoot, clamped to 8 bits, moves pixels by up to 14/255)
+UINT8_INTERPOLATIONS = ("bilinear",)
 #: the integer settings and their smallest value
 _INTEGERS = {"batch_size": 1, "num_workers": 0, "fold_every": 1}
 #: the flags, ``group.key`` for those of a group
@@ -91,6 +105,8 @@ _BOOLEANS = (
     "preprocessing.resize_force",
     "preprocessing.antialias",
     "preprocessing.exif_orientation",
+    "preprocessing.resize_uint8",
+    "preprocessing.jpeg_draft",
 )
 
 
@@ -154,20 +170,74 @@ def target_size(height: int, width: int, prep: Mapping[str, Any]) -> tuple[int, 
     return ph * PATCH, pw * PATCH
 
 
-def preprocess(image: np.ndarray, conf: Mapping[str, Any]) -> torch.Tensor:
+def preprocess(
+    image: np.ndarray, conf: Mapping[str, Any], full_hw: tuple[int, int] | None = None
+) -> torch.Tensor:
     """``uint8 [H, W, 3]`` RGB -> normalised float ``[3, H', W']`` (see :func:`target_size`).
 
-    ``conf`` is the stage conf or its ``preprocessing`` part.
+    ``conf`` is the stage conf or its ``preprocessing`` part. ``full_hw``: the ``(H, W)``
+    of the file when ``image`` is it decoded at 1/k scale (:func:`load_image`): the input
+    gets the size of the whole file, each of its pixels sampled where the whole file's
+    would be (the decoded image spans ``H / k`` rows, its last one only partly). With
+    ``resize_uint8`` the resize runs on the 8-bit pixels (torch's uint8 kernels, rounded
+    to 8 bits: within 1/255 of the float resize, several times faster for large images).
     """
     prep = conf.get("preprocessing", conf)
-    x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
-    size = target_size(image.shape[0], image.shape[1], prep)
-    if size != tuple(x.shape[-2:]):
-        mode = prep["interpolation"]
-        kwargs: dict[str, Any] = {"mode": mode}
-        if mode in ("bilinear", "bicubic"):
-            kwargs.update(align_corners=False, antialias=bool(prep["antialias"]))
-        x = F.interpolate(x[None], size=size, **kwargs)[0]
+    h, w = image.shape[:2]
+    full_h, full_w = full_hw or (h, w)
+    size = target_size(full_h, full_w, prep)
+    scale = None
+    if (full_h, full_w) != (h, w):
+        k = 2 ** round(math.log2(max(full_h / h, full_w / w)))  # Pillow's 2, 4 or 8
+        scale = (size[0] * k / full_h, size[1] * k / full_w)
+        # one more row and column (copies of the last), so that the sampled size, the floor
+        # of (h + 1) * scale, is never under the input size (h * scale may round under it)
+        image = np.pad(image, ((0, 1), (0, 1), (0, 0)), mode="edge")
+    pixels = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)
+    if size != (h, w) and prep.get("resize_uint8", False):
+        x = _resize(pixels, size, prep, scale).float().div_(255.0)
+    else:
+        x = pixels.float().div_(255.0)
+        if size != (h, w) or scale is not None:
+            x = _resize(x, size, prep, scale)
     mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
     return (x - mean) / std
+
+
+def _resize(
+    x: torch.Tensor,
+    size: tuple[int, int],
+    prep: Mapping[str, Any],
+    scale: tuple[float, float] | None = None,
+) -> torch.Tensor:
+    """``[3, H, W]`` (uint8 or float) -> ``[3, *size]`` of the same dtype; ``scale``: the
+    output/input factors to sample with instead of ``size / (H, W)`` (the output is cut
+    to ``size``)."""
+    mode = prep["interpolation"]
+    kwargs: dict[str, Any] = {"mode": mode}
+    if mode in ("bilinear", "bicubic"):
+        kwargs.update(align_corners=False, antialias=bool(prep["antialias"]))
+    if scale is None:
+        return F.interpolate(x[None], size=size, **kwargs)[0]
+    out = F.interpolate(x[None], scale_factor=scale, recompute_scale_factor=False, **kwargs)[0]
+    return out[:, : size[0], : size[1]]
+
+
+def load_image(path: str | Path, conf: Mapping[str, Any]) -> tuple[torch.Tensor, tuple[int, int]]:
+    """Read and preprocess one image file: ``(float [3, H', W'], (W, H) of the file)``.
+
+    With ``jpeg_draft`` a JPEG is decoded at the smallest DCT scale that keeps it at least
+    twice the network input (:func:`megaloc_sfm.io.pixels.read_image_reduced`); the input
+    size is the one of the whole file either way. Raises ImageReadError naming the file.
+    """
+    prep = conf.get("preprocessing", conf)
+    orient = prep["exif_orientation"]
+
+    def wanted(h: int, w: int) -> tuple[int, int]:
+        return target_size(h, w, prep)
+
+    image, (w, h) = read_image_reduced(
+        path, exif_orientation=orient, min_hw=wanted if prep.get("jpeg_draft") else None
+    )
+    return preprocess(image, prep, (h, w)), (w, h)

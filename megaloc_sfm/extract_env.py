@@ -15,6 +15,7 @@ from .devices import exact_fp32
 from .devices import pick_device as pick_device  # re-exported: extract.pick_device
 from .errors import UserError
 from .extract_presets import PRECISIONS as PRECISIONS  # re-exported
+from .extract_presets import recorded
 from .models.megaloc import DESCRIPTOR_DIM
 
 
@@ -76,7 +77,7 @@ def file_attrs(conf: Mapping[str, Any], info: Any) -> dict[str, Any]:
     attrs: dict[str, Any] = {
         "model": conf["model"]["name"],
         "descriptor_dim": DESCRIPTOR_DIM,
-        "preprocessing": json.dumps(dict(conf["preprocessing"]), sort_keys=True),
+        "preprocessing": json.dumps(recorded(dict(conf["preprocessing"])), sort_keys=True),
         "conf": json.dumps(dict(conf), sort_keys=True),
         "precision": conf["precision"],
         "dtype": "float16" if conf["as_half"] else "float32",

@@ -40,6 +40,7 @@ import numpy as np
 
 from .config import ConfigError
 from .errors import UserError
+from .extract_presets import LATER_KEYS
 from .io.h5 import (
     FINGERPRINT_KEYS,
     DescriptorFileError,
@@ -84,11 +85,8 @@ def shard_path(output: Path, rank: int, world_size: int) -> Path:
 def differences(
     old: dict[str, Any], new: dict[str, Any], labels: tuple[str, str] = ("in the file", "now")
 ) -> list[str]:
-    """The settings of ``COMPAT_KEYS`` on which two attribute sets disagree, described.
-
-    Weights are compared by SHA-256 when both sides have one, else by description.
-    ``labels``: how the two sides are named in the descriptions.
-    """
+    """The settings of ``COMPAT_KEYS`` on which two attribute sets disagree, described
+    (``labels`` name the two sides); weights by SHA-256 when both have one, else by name."""
     lo, ln = labels
     out = []
     for key in COMPAT_KEYS:
@@ -108,10 +106,11 @@ def differences(
             continue
         if key == "preprocessing":
             try:
-                pa, pb = json.loads(a), json.loads(b)
+                pa, pb = json.loads(a), json.loads(b)  # type: ignore[arg-type]  # None: TypeError
             except (TypeError, ValueError):
                 pa = pb = None
             if isinstance(pa, dict) and isinstance(pb, dict):
+                pa, pb = ({**LATER_KEYS, **d} for d in (pa, pb))  # keys left out at default
                 out.extend(
                     f"preprocessing.{k}: {pa.get(k)} {lo}, {pb.get(k)} {ln}"
                     for k in sorted(set(pa) | set(pb))
@@ -244,11 +243,11 @@ class DescriptorWriter:
             check_compatible(self.output, existing, self.attrs, self.hint)
         if meta.exists():
             try:
-                old = json.loads(meta.read_text())
+                recorded = json.loads(meta.read_text())
             except ValueError:
-                old = None
-            if old is not None:
-                check_compatible(self.output, old, self.attrs, self.hint)
+                recorded = None
+            if recorded is not None:
+                check_compatible(self.output, recorded, self.attrs, self.hint)
         for stale in self.dir.glob("*.tmp"):
             stale.unlink()
         _atomic_bytes(meta, lambda f: f.write(json.dumps(self.attrs).encode()))
@@ -273,7 +272,7 @@ class DescriptorWriter:
             return
         self._seq += 1
         path = self.dir / f"batch-{self._seq:08d}.npz"
-        arrays = {
+        arrays: dict[str, Any] = {  # Any: numpy's savez stub types **kwds against allow_pickle
             "names": np.array(list(names), dtype=str),
             "descriptors": np.asarray(descriptors),
             "image_sizes": np.asarray(image_sizes, dtype=np.int64),

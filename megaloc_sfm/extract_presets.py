@@ -24,6 +24,8 @@ default_conf: dict[str, Any] = {
         "interpolation": "bilinear",
         "antialias": True,
         "exif_orientation": True,
+        "resize_uint8": False,  # resize the 8-bit pixels (rounded to 8 bits): the -fast presets
+        "jpeg_draft": False,  # decode a JPEG at 1/2-1/8 scale, >= 2x the input: the -fast presets
     },
     "batch_size": 8,
     "num_workers": 2,
@@ -50,6 +52,16 @@ def _max(n: int) -> dict[str, Any]:
     )
 
 
+#: what a ``-fast`` preset changes: the resize works on the 8-bit pixels and a large JPEG is
+#: decoded at 1/2, 1/4 or 1/8 scale while at least twice the network input (README, "Faster
+#: preprocessing", gives the measured speed and the differences from the exact path)
+FAST = {"resize_uint8": True, "jpeg_draft": True}
+
+
+def _fast(conf: dict[str, Any]) -> dict[str, Any]:
+    return merge_conf(conf, {"output": conf["output"] + "-fast", "preprocessing": FAST})
+
+
 confs: dict[str, dict[str, Any]] = {
     "megaloc": copy.deepcopy(default_conf),
     "megaloc-224": _square(224),
@@ -58,7 +70,18 @@ confs: dict[str, dict[str, Any]] = {
     "megaloc-max322": _max(322),
     "megaloc-max512": _max(512),
     "megaloc-max1024": _max(1024),
+    "megaloc-fast": _fast(default_conf),
 }
 
+#: preprocessing keys added after the first descriptor files were written, at the value those
+#: files were made with: a record leaves a key out at that value (:func:`recorded`), so that
+#: older files and caches still match the runs that use the same preprocessing
+LATER_KEYS: dict[str, Any] = {"resize_uint8": False, "jpeg_draft": False}
 
-__all__ = ["PRECISIONS", "confs", "default_conf"]
+
+def recorded(prep: dict[str, Any]) -> dict[str, Any]:
+    """``prep`` as descriptor files and caches record it (see :data:`LATER_KEYS`)."""
+    return {k: v for k, v in prep.items() if k not in LATER_KEYS or v != LATER_KEYS[k]}
+
+
+__all__ = ["FAST", "LATER_KEYS", "PRECISIONS", "confs", "default_conf", "recorded"]

@@ -154,32 +154,32 @@ def main(
     output = Path(output)
     if output.is_symlink():  # update the file the link points to, keep the link
         output = output.resolve()
-    inputs = [Path(p) for p in inputs]
-    if not inputs:
+    paths = [Path(p) for p in inputs]
+    if not paths:
         raise MergeError("no input file to merge")
     completing = output.exists() and not overwrite
-    if completing and output.resolve() not in {p.resolve() for p in inputs}:
-        inputs = [output, *inputs]
-    attrs = _check_inputs(inputs, completing)
+    if completing and output.resolve() not in {p.resolve() for p in paths}:
+        paths = [output, *paths]
+    attrs = _check_inputs(paths, completing)
     merged: dict[str, Any] = {}
     for a in attrs:
         merged = merge_attrs(merged, a) if merged else dict(a)
     merged.pop("shard", None)
 
     output.parent.mkdir(parents=True, exist_ok=True)
-    needed = sum(p.stat().st_size for p in inputs)  # at most: duplicates are written once
+    needed = sum(p.stat().st_size for p in paths)  # at most: duplicates are written once
     check_free_space(output.parent, needed, f"merging into {output}")
     tmp = output.with_name(f"{output.name}.merge-{os.getpid()}.tmp")  # its own: runs side by side
     where: dict[str, Path] = {}
     try:
         with h5py.File(tmp, "w") as out:
             write_attrs(out, merged)
-            for p in inputs:
+            for p in paths:
                 _copy(p, out, where, atol)
         os.replace(tmp, output)
     finally:
         tmp.unlink(missing_ok=True)
-    logger.info("merged %d descriptors from %d file(s) into %s", len(where), len(inputs), output)
+    logger.info("merged %d descriptors from %d file(s) into %s", len(where), len(paths), output)
     return output
 
 

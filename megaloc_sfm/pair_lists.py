@@ -53,7 +53,7 @@ def sequential_pairs(names: Sequence[str], window: int) -> list[tuple[str, str]]
     by_dir: dict[str, list[str]] = {}
     for n in sorted(set(names)):
         by_dir.setdefault(n.rsplit("/", 1)[0] if "/" in n else "", []).append(n)
-    out = []
+    out: list[tuple[str, str]] = []
     for group in by_dir.values():
         for i, a in enumerate(group):
             out.extend((a, b) for b in group[i + 1 : i + 1 + window])

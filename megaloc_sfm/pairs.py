@@ -238,8 +238,13 @@ def run(
     if overrides:
         conf = get_conf({**conf, **overrides})
     # as given: a trailing "/" (a folder to create) must reach resolve_descriptors
-    one = isinstance(descriptors, str | Path)
-    given = [] if descriptors is None else [descriptors] if one else list(descriptors)
+    given: list[str | Path]
+    if descriptors is None:
+        given = []
+    elif isinstance(descriptors, str | Path):
+        given = [descriptors]
+    else:
+        given = list(descriptors)
     if image_dir is None and not given:
         raise PairsError(
             f"give {lab['image_dir']} (extracts what is missing) or {lab['descriptors']}"

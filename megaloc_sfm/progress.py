@@ -19,7 +19,7 @@ import sys
 import threading
 import time
 from types import TracebackType
-from typing import TextIO
+from typing import TextIO, TypeGuard
 
 from tqdm import tqdm
 
@@ -68,7 +68,7 @@ _redirected: list[tuple[logging.StreamHandler, TextIO]] = []  # (handler, its ow
 _last_resort: logging.Handler | None = None  # logging.lastResort while bars are drawn
 
 
-def _is_console(handler: logging.Handler) -> bool:
+def _is_console(handler: logging.Handler) -> TypeGuard[logging.StreamHandler]:
     return (
         isinstance(handler, logging.StreamHandler)
         and not isinstance(handler, logging.FileHandler)
@@ -88,11 +88,11 @@ def _redirect_console(bar_class: type[tqdm]) -> None:
         for h in logging.getLogger().handlers:
             if _is_console(h):
                 _redirected.append((h, h.stream))
-                h.setStream(_AboveBars(h.stream, bar_class))  # type: ignore[arg-type]
+                h.setStream(_AboveBars(h.stream, bar_class))
         last = logging.lastResort
         if last is not None:
             _last_resort = last
-            stand_in = logging.StreamHandler(_AboveBars(sys.stderr, bar_class))  # type: ignore[arg-type]
+            stand_in = logging.StreamHandler(_AboveBars(sys.stderr, bar_class))
             stand_in.setLevel(last.level)
             logging.lastResort = stand_in
 

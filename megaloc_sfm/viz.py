@@ -21,6 +21,7 @@ import logging
 import re
 from collections.abc import Sequence
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -94,14 +95,14 @@ def _frame_colors(
     pos = [None] * k if positives is None else list(positives)
     out = [UNKNOWN_COLOR if p is None else POSITIVE_COLOR if p else NEGATIVE_COLOR for p in pos]
     for i, c in enumerate(colors or []):
-        out[i] = out[i] if c is None else tuple(c)
+        out[i] = out[i] if c is None else cast("tuple[int, int, int]", tuple(c))
     return out
 
 
 def _ink(color: tuple[int, int, int]) -> tuple[int, int, int]:
     """The caption colour of a frame colour: light ones darkened to stay readable on white."""
     light = 0.299 * color[0] + 0.587 * color[1] + 0.114 * color[2] > 140
-    return tuple(int(c * 0.6) for c in color) if light else color
+    return cast("tuple[int, int, int]", tuple(int(c * 0.6) for c in color)) if light else color
 
 
 def compose_retrieval_row(

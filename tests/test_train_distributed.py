@@ -82,3 +82,37 @@ def test_single_process_helpers_are_no_ops(monkeypatch):
     assert p.grad.tolist() == [2.0, 2.0, 2.0]
     assert dist_helpers.reduce_mean(3.0, torch.device("cpu")) == 3.0
     assert dist_helpers.reduce_means([3.0, 4.0], torch.device("cpu")) == [3.0, 4.0]
+
+
+GATHER = textwrap.dedent(
+    """
+    import json, sys
+    import torch
+    from megaloc_sfm.train import distributed as d
+    from megaloc_sfm.train.mining import gather_shares, share
+
+    info = d.setup("cpu")
+    out = {}
+    for total in (5, 1):  # uneven shares; with 1 place, rank 1 describes none
+        full = torch.arange(total * 3, dtype=torch.float32).view(total, 3)
+        local = full[share(total, info.rank, info.world_size)]
+        out[total] = gather_shares(local, total).tolist()
+    json.dump(out, open(sys.argv[1] + f"/gather{info.rank}.json", "w"))
+    d.teardown()
+    """
+)
+
+
+def test_gloo_ranks_mine_with_the_same_descriptors(tmp_path):
+    """Each rank describes its share of the places of an MSLS refresh; every rank gets all."""
+    script = tmp_path / "gather.py"
+    script.write_text(GATHER)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2"]
+    cmd += ["--master_port", str(free_port()), str(script), str(tmp_path)]
+    proc = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=300, env=torchrun_env(tmp_path)
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r0, r1 = (json.loads((tmp_path / f"gather{r}.json").read_text()) for r in (0, 1))
+    assert r0 == r1
+    assert r0["5"] == np.arange(15).reshape(5, 3).tolist() and r0["1"] == [[0.0, 1.0, 2.0]]

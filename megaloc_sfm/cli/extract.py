@@ -46,7 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         type=nonempty("--conf", "a preset name (e.g. megaloc), or leave the option out"),
         help=f"preprocessing preset: {', '.join(confs)}, or any megaloc-<N> (square N) / "
-        "megaloc-max<N> (long side N). Default: megaloc (322x322)",
+        "megaloc-max<N> (long side N), each also as ...-fast (8-bit resize, JPEGs decoded "
+        "at 1/2-1/8 scale: faster for large photos, not bit-identical). Default: megaloc "
+        "(322x322)",
     )
     p.add_argument(
         "--resize-max",

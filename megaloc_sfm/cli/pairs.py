@@ -59,7 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--conf",
         default=None,
         type=nonempty("--conf", "a preset name (e.g. megaloc), or leave the option out"),
-        help="extraction preset (default megaloc)",
+        help="extraction preset (default megaloc; megaloc-fast for large photos, see "
+        "megaloc-extract --help)",
     )
     src.add_argument("--resize-max", type=int, help="extraction: long side N (preset megaloc-maxN)")
     sel = p.add_argument_group("selection (hloc's pairs_from_retrieval)")

@@ -66,7 +66,7 @@ if hasattr(os, "register_at_fork"):
 def _try_lock(f: IO[bytes], shared: bool) -> bool:
     """A non-blocking ``flock`` on ``f``; False when another process holds a conflicting one."""
     if fcntl is None:  # not POSIX
-        return True
+        return True  # type: ignore[unreachable]  # fcntl is None on Windows only
     try:
         fcntl.flock(f.fileno(), (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -101,7 +101,9 @@ def hold_outputs(folder: Path) -> Iterator[Path]:
     """
     path = lock_file(folder)
     if fcntl is None:
-        logger.warning("no file locks here (fcntl): run one megaloc-sfm in %s at a time", folder)
+        logger.warning(  # type: ignore[unreachable]  # fcntl is None on Windows only
+            "no file locks here (fcntl): run one megaloc-sfm in %s at a time", folder
+        )
     f = open(path, "ab")  # noqa: SIM115 - closed by _holding
     if not _try_lock(f, shared=False):
         f.close()

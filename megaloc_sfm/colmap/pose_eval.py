@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..errors import UserError
 
@@ -36,7 +37,7 @@ class PoseFileError(UserError, ValueError):
     """A pose file with a malformed line."""
 
 
-def quat_to_rotmat(q: Sequence[float]) -> np.ndarray:
+def quat_to_rotmat(q: ArrayLike) -> np.ndarray:
     """Unit quaternion ``(w, x, y, z)`` (normalised here) to a rotation matrix ``[3, 3]``."""
     w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
     return np.array(
@@ -71,12 +72,12 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:  # noqa: N803
     return q if w >= 0 else -q
 
 
-def camera_center(q: Sequence[float], t: Sequence[float]) -> np.ndarray:
+def camera_center(q: ArrayLike, t: ArrayLike) -> np.ndarray:
     """World position ``[3]`` of a camera with world-to-camera pose ``(q, t)``."""
     return -quat_to_rotmat(q).T @ np.asarray(t, np.float64)
 
 
-def rotation_error_deg(q_est: Sequence[float], q_gt: Sequence[float]) -> float:
+def rotation_error_deg(q_est: ArrayLike, q_gt: ArrayLike) -> float:
     """Angle (degrees) of the rotation between two orientations."""
     R = quat_to_rotmat(q_est) @ quat_to_rotmat(q_gt).T
     cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)

@@ -39,7 +39,7 @@ def run_mapping(
         pycolmap.set_random_seed(int(conf["seed"]))
     work_dir.mkdir(parents=True, exist_ok=True)
     logger.info("%s mapping of %s", mapper, database)
-    if mapper == "incremental":
+    if isinstance(opts, pycolmap.IncrementalPipelineOptions):  # mapper == "incremental"
         models = pycolmap.incremental_mapping(database, image_dir, work_dir, opts)
     else:
         models = pycolmap.global_mapping(database, image_dir, work_dir, opts)

@@ -295,8 +295,8 @@ def _stages(
 
     # 2. pairs
     pair_conf = {k: conf[k] for k in ("retrieval", *PAIR_KEYS[retrieval])}  # what it reads
-    pair_inputs = {"megaloc": [desc_path], "file": [Path(str(conf["pairs_file"]))]}
-    pair_inputs = pair_inputs.get(retrieval, [])
+    pair_files = {"megaloc": [desc_path], "file": [Path(str(conf["pairs_file"]))]}
+    pair_inputs = pair_files.get(retrieval, [])
     pairs_key = fingerprint({"p": pair_conf, "names": names}, pair_inputs)
     # folders made before the key held only what the retrieval reads: their record stands,
     # so that an unchanged run matches nothing again

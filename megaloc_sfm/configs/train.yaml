@@ -2,12 +2,14 @@
 # one sub-batch of 32 places x 4 images per dataset per iteration, two for SF-XL
 # (frontal + lateral), i.e. 6 sub-batches of 128 images at 224x224, 40k iterations,
 # multi-similarity loss per sub-batch, one backward per sub-batch, one AdamW step.
-# Set each dataset's root (and msls.descriptors for hard-place batches), e.g.
+# Set each dataset's root, e.g.
 #   megaloc-train --config configs/train.yaml --output runs/megaloc \
 #     datasets.0.root=/data/sf_xl/raw/train/panoramas datasets.1.root=/data/gsv_cities ...
 # SF-XL: EigenPlaces crops the whole 360 panoramas of raw/train/panoramas (panoramas: true);
 # for the 512x512 crops of processed/train set panoramas: false instead.
 # MSLS: cities: null takes every train_val/ city except the val cities cph and sf (MSLS val).
+# MSLS hard places as CliqueMining: the model being trained describes 10k places every 1000
+# iterations (one image each, at train.image_size; about 40 refreshes of 10-30 s on a GPU).
 seed: 0
 device: auto
 # the paper's start: a DINOv2 ViT-B/14 backbone, SALAD and the linear layer initialised anew;
@@ -25,11 +27,14 @@ datasets:
     panoramas: true      # whole 360 panoramas, cropped towards each class's focal point
   - type: gsv_cities
     root: /data/gsv_cities
-  - type: msls           # hard-place batches when descriptors are given
+  - type: msls           # hard-place batches (CliqueMining), mined with the trained model
     root: /data/msls
     cities: null         # every train_val/ city except MSLS's val cities (cph, sf)
     exclude_panoramas: true  # leave out raw.csv pano=True rows, as mapillary_sls does
-    descriptors: null    # e.g. megaloc-extract --images /data/msls --output msls.h5
+    descriptors: null    # optional start (megaloc-extract --images /data/msls --output msls.h5)
+    refresh_every: 1000  # iterations between refreshes of the descriptors (null: never)
+    refresh_places: 10000  # places described per refresh (random among the usable ones)
+    refresh_images: 1    # images averaged per place
   - type: colmap         # MegaScenes: reconstructions with their images
     root: /data/megascenes/images
     reconstructions: /data/megascenes/sparse

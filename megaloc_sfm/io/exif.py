@@ -73,9 +73,10 @@ def _dms(value: Any) -> float | None:
     """Degrees from an EXIF (degrees, minutes, seconds) triple (or a single number)."""
     if isinstance(value, tuple | list):
         parts = [_float(v) for v in value]
-        if not parts or any(p is None for p in parts):
+        numbers = [p for p in parts if p is not None]
+        if not parts or len(numbers) < len(parts):
             return None
-        return sum(p / 60.0**i for i, p in enumerate(parts[:3]))  # type: ignore[operator]
+        return sum(p / 60.0**i for i, p in enumerate(numbers[:3]))
     return _float(value)
 
 

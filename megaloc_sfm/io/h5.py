@@ -232,7 +232,7 @@ def write_entries(
     key: str = DESCRIPTOR_KEY,
     *,
     replace: bool = False,
-    group_attrs: Mapping[str, Sequence] | None = None,
+    group_attrs: Mapping[str, Sequence | np.ndarray] | None = None,
 ) -> int:
     """Write one group per name, as hloc's ``extract_features`` does.
 

@@ -5,13 +5,15 @@ converted to ``uint8 [H, W, 3]`` RGB (16-bit values scaled by 255/65535 and
 rounded); EXIF orientation is applied unless ``exif_orientation=False`` (see
 :mod:`megaloc_sfm.io.images`). Images of more than :data:`MAX_PIXELS` are refused
 before they are decoded; :func:`open_header` reads the size and EXIF of any.
+:func:`read_image_reduced` may decode a JPEG at 1/2, 1/4 or 1/8 of its size when
+it is resized further anyway (the opt-in ``preprocessing.jpeg_draft``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -121,24 +123,49 @@ def _too_large(path: Path, width: int, height: int) -> ImageReadError | None:
     )
 
 
-def _read_pil(path: Path, exif_orientation: bool) -> np.ndarray:
+_ORIENTATION = 0x0112  # the EXIF orientation tag
+#: EXIF orientations that swap the stored width and height (transposes and 90 deg turns)
+_SWAPPING = (5, 6, 7, 8)
+#: the decoded JPEG is kept at least this many times the size asked for (see read_image_reduced)
+DRAFT_MARGIN = 2
+
+
+def _draft(img: Any, min_hw: tuple[int, int], exif_orientation: bool) -> None:
+    """Let Pillow decode a JPEG at 1/2, 1/4 or 1/8 scale (in the DCT domain) while both
+    stored sides stay at least ``DRAFT_MARGIN`` times ``min_hw`` (upright ``(H, W)``)."""
+    if img.format != "JPEG":
+        return
+    h, w = (DRAFT_MARGIN * int(v) for v in min_hw)
+    turned = exif_orientation and img.getexif().get(_ORIENTATION) in _SWAPPING
+    img.draft(img.mode, (h, w) if turned else (w, h))  # Pillow's (width, height)
+
+
+def _read_pil(
+    path: Path, exif_orientation: bool, min_hw: Callable[[int, int], tuple[int, int]] | None
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Decode with Pillow: ``(uint8 [H, W, 3] RGB, upright (width, height) of the file)``."""
     from PIL import ImageOps
 
     with open_header(path) as img:
         big = _too_large(path, *img.size)
         if big is not None:
             raise big  # refused before its pixels are decoded
+        width, height = img.size
+        if exif_orientation and img.getexif().get(_ORIENTATION) in _SWAPPING:
+            width, height = height, width
+        if min_hw is not None:
+            _draft(img, min_hw(height, width), exif_orientation)
         img.load()  # decodes everything: a truncated file raises here
         if exif_orientation:
-            img = ImageOps.exif_transpose(img)
+            ImageOps.exif_transpose(img, in_place=True)  # no copy of an upright image
         if img.mode in ("RGB", "L", "LA", "RGBA"):
-            return to_rgb8(np.asarray(img))
+            return to_rgb8(np.asarray(img)), (width, height)
         if img.mode.startswith(("I", "F")):
             arr = np.asarray(img)
             if img.mode.startswith("I;16") or img.mode == "I":
                 arr = arr.astype(np.int64)
-            return to_rgb8(arr)
-        return to_rgb8(np.asarray(img.convert("RGB")))
+            return to_rgb8(arr), (width, height)
+        return to_rgb8(np.asarray(img.convert("RGB"))), (width, height)
 
 
 def _read_cv2(path: Path, exif_orientation: bool) -> np.ndarray | None:
@@ -177,29 +204,52 @@ def read_image(path: str | Path, *, exif_orientation: bool = True) -> np.ndarray
     Raises:
         ImageReadError naming the file when it cannot be decoded.
     """
+    return read_image_reduced(path, exif_orientation=exif_orientation)[0]
+
+
+def read_image_reduced(
+    path: str | Path,
+    *,
+    exif_orientation: bool = True,
+    min_hw: Callable[[int, int], tuple[int, int]] | None = None,
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Read one image as :func:`read_image` does, a JPEG possibly decoded smaller.
+
+    With ``min_hw`` (upright ``(H, W)`` of the file -> the ``(H, W)`` it will be resized
+    to), a JPEG is decoded by libjpeg at the smallest of 1, 1/2, 1/4 or 1/8 scale whose
+    sides are all at least :data:`DRAFT_MARGIN` times that size (Pillow's ``draft``: the
+    DCT blocks are decoded at the smaller size, several times faster for phone photos).
+    Other formats are decoded whole.
+
+    Returns:
+        ``(uint8 [h, w, 3] RGB, (W, H))``: the pixels and the upright size of the file
+        (``(w, h) == (W, H)`` unless the JPEG was decoded smaller).
+    """
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
     if not path.is_file():
         raise ImageReadError(f"image not found: {path}")
     try:
-        out = _read_pil(path, exif_orientation)
+        out, size = _read_pil(path, exif_orientation, min_hw)
     except ImageReadError:
         raise
     except (UnidentifiedImageError, ValueError, TypeError) as err:
         try:
-            out = _read_cv2(path, exif_orientation)
+            decoded = _read_cv2(path, exif_orientation)
         except Exception:
-            out = None
-        if out is None:
+            decoded = None
+        if decoded is None:
             raise ImageReadError(f"cannot read image {path}: {_reason(err, path)}") from err
+        out = decoded
         big = _too_large(path, out.shape[1], out.shape[0])
         if big is not None:
             raise big from err
+        size = (out.shape[1], out.shape[0])
     except (OSError, SyntaxError, EOFError, Image.DecompressionBombError) as err:
         raise ImageReadError(f"cannot read image {path}: {_reason(err, path)}") from err
     if not out.flags.writeable:  # arrays viewing Pillow's buffer are read-only
         out = out.copy()
     if out.shape[0] == 0 or out.shape[1] == 0:
         raise ImageReadError(f"cannot read image {path}: it has no pixels")
-    return out
+    return out, size

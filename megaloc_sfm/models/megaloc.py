@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from .dinov2 import PATCH, DINOv2, round_to_patch
 from .salad import SALAD
+
+if TYPE_CHECKING:
+    from ..weights import WeightsInfo
 
 DESCRIPTOR_DIM = 8448
 SALAD_DIM = 64 * 256 + 256  # 16640
@@ -59,6 +64,10 @@ class MegaLoc(nn.Module):
         >>> model(torch.randn(2, 3, 322, 322)).shape
         torch.Size([2, 8448])
     """
+
+    # where the weights came from: set by load_megaloc and init_weights, absent before
+    # (readers use getattr(model, "weights_info", None)); declared only, not defined here
+    weights_info: WeightsInfo | None
 
     def __init__(self, fused: bool = True) -> None:
         super().__init__()

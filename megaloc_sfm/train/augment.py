@@ -34,6 +34,9 @@ class TrainTransform(nn.Module):
     generator (seed it for reproducible runs).
     """
 
+    mean: torch.Tensor  # [1, 3, 1, 1] buffers, registered in __init__
+    std: torch.Tensor
+
     def __init__(self, ops: int = 3, magnitude: float = 9.0, enabled: bool = True) -> None:
         super().__init__()
         self.augment = RandAugment(ops, magnitude) if enabled and ops else None

@@ -147,17 +147,25 @@ def resolve_workers(requested: int | None, cap: int = DEFAULT_MAX_WORKERS) -> in
 
 
 def loader(
-    data: SubBatches | torch.utils.data.Dataset, start: int, workers: int
+    data: SubBatches | torch.utils.data.Dataset,
+    start: int,
+    workers: int,
+    stop: int | None = None,
 ) -> Iterator[torch.Tensor]:
     """Iterate ``data`` from iteration ``start`` on, decoding in ``workers`` processes.
 
-    Raises DatasetError (one line) for a sub-batch that could not be loaded. The loader
-    has its own generator, so starting it leaves torch's global random state alone.
+    ``stop``: the iteration before which it ends (None: the last), so that nothing after
+    it is prefetched (a sub-batch drawn after a refresh of the mining descriptors must be
+    drawn by a new loader, see :mod:`.mining`). Raises DatasetError (one line) for a
+    sub-batch that could not be loaded. The loader has its own generator, so starting it
+    leaves torch's global random state alone.
     """
+    total = len(data)  # type: ignore[arg-type]  # torch's Dataset declares no __len__
+    end = total if stop is None else min(stop, total)
     dl = torch.utils.data.DataLoader(
         _Fetching(data) if isinstance(data, SubBatches) else data,
         batch_size=None,
-        sampler=range(start, len(data)),
+        sampler=range(start, end),
         num_workers=workers,
         persistent_workers=workers > 0,
         prefetch_factor=2 if workers > 0 else None,

@@ -6,11 +6,11 @@ images), computes the multi-similarity loss of each sub-batch and calls
 sub-batch; the gradients accumulate, and one optimizer step follows. The
 gradient equals that of the summed loss ``L = L_1 + ... + L_n``.
 
-Reproducibility: the images of an iteration are a pure function of
-``(seed, iteration, source, rank)`` (see :mod:`.data`), and torch's random
-generators (RandAugment) are seeded from ``(seed, iteration, rank)`` at the
-start of each iteration, so a resumed run is bit-identical to an
-uninterrupted one on the CPU.
+Reproducibility: the images of an iteration are a pure function of ``(seed,
+iteration, source, rank)`` and the mining descriptors in force (:mod:`.data`,
+:mod:`.mining`), and torch's random generators (RandAugment) are seeded from
+``(seed, iteration, rank)`` at the start of each iteration, so a resumed run
+is bit-identical to an uninterrupted one on the CPU.
 """
 
 from __future__ import annotations
@@ -215,7 +215,7 @@ def main(
             winfo.description,
         )
         run = _Run(conf, output, info, device, model, trained, params, opt, sched)
-        run.train(sources, val, transform, loss_fn, step, best)
+        run.train(sources, val, transform, loss_fn, step, best, (state or {}).get("mining"))
     except BaseException:
         if info.is_main and not resume and ckpt.remove_failed_start(output, created):
             logger.info("removed the files of the failed start from %s", output)
@@ -252,10 +252,14 @@ class _Run:
         self.device, self.model, self.trained, self.params = device, model, trained, params
         self.opt, self.sched = opt, sched
         self.saved = 0  # the iteration of the last checkpoint
+        self.mining: Any = None  # the run's .mining.Mining, once training starts
 
-    def train(self, sources, val, transform, loss_fn: MultiSimilarity, step: int, best) -> None:
+    def train(
+        self, sources, val, transform, loss_fn: MultiSimilarity, step: int, best, saved_mining
+    ) -> None:
         from ..progress import Progress
         from .data import SubBatches, loader, resolve_workers
+        from .mining import Mining
         from .trainable import forward_train
 
         conf, tc, info, device, model = self.conf, self.tc, self.info, self.device, self.model
@@ -275,7 +279,9 @@ class _Run:
         ]
         workers = resolve_workers(tc["num_workers"])
         logger.debug("%d loader worker(s) per dataset", workers)
-        iters = [loader(d, step, workers) for d in datas]
+        mining = self.mining = Mining(sources, conf, info, device)  # MSLS refresh_every
+        mining.restore(saved_mining, step, self.output / ckpt.STATE_FILE)
+        iters = [loader(d, step, workers, mining.stop(i, step)) for i, d in enumerate(datas)]
         writer = _tensorboard(self.output, step) if info.is_main else None
         model.train()
         transform.train()
@@ -283,6 +289,8 @@ class _Run:
         bar = Progress(tc["iterations"], "train", "it", info.is_main, log=logger, initial=step)
         try:
             for step in range(first, tc["iterations"]):
+                for i in mining.refresh(step, model):  # a new loader draws with the new ones
+                    iters[i] = loader(datas[i], step, workers, mining.stop(i, step))
                 torch.manual_seed(iteration_seed(conf["seed"], step, info.rank))
                 self.opt.zero_grad(set_to_none=True)
                 try:
@@ -375,6 +383,7 @@ class _Run:
             "best": best,
             "trained": self.trained,
             "world_size": self.info.world_size,
+            "mining": self.mining.state() if self.mining else {},  # the descriptors in force
         }
         ckpt.save_checkpoint(self.output, self.model, state)
         self.saved = step

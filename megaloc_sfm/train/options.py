@@ -180,10 +180,11 @@ def check_conf(conf: dict[str, Any]) -> None:
         raise ConfigError("datasets must be a list of {type: ..., root: ...} entries")
     from .datasets import dataset_conf
 
-    for i, spec in enumerate(datasets):
-        dataset_conf(spec, f"datasets.{i}")  # type, options and values; reads no file
-    tc = conf["train"]
+    entries = [dataset_conf(spec, f"datasets.{i}")[1] for i, spec in enumerate(datasets)]
+    tc = conf["train"]  # above: type, options and values of each dataset; reads no file
     check_batch_shape(tc)
+    for i, entry in enumerate(entries):
+        check_mining(entry, f"datasets.{i}", tc["places_per_batch"])
     _need_int(conf, "train.iterations", 1)
     check_image_size(conf, "train.image_size")
     _need_int(conf, "train.trainable_blocks", 0, BLOCKS)
@@ -218,6 +219,18 @@ def check_conf(conf: dict[str, Any]) -> None:
         metrics = tuple(f"R@{n}" for n in RECALL_NS)
         _need_choice(conf, "val.metric", metrics)
         _need_choice(conf, "val.without_positive", ("miss", "skip"))
+
+
+def check_mining(entry: dict[str, Any], where: str, places: int) -> None:
+    """An ``msls`` entry that refreshes its descriptors must describe enough places for a
+    sub-batch (``refresh_places`` >= ``train.places_per_batch``)."""
+    count = entry.get("refresh_places")
+    if entry.get("refresh_every") and count is not None and count < places:
+        raise ConfigError(
+            f"{where}.refresh_places {count} is below {named('train.places_per_batch')} "
+            f"{places}: a refresh must describe at least the places of one sub-batch; raise "
+            f"{where}.refresh_places (null: every place)"
+        )
 
 
 def _magnitude(value: float) -> bool:

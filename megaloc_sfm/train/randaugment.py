@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -122,7 +123,7 @@ def _rotate(x: Tensor, v: Tensor) -> Tensor:
 
 def _gray(x: Tensor) -> Tensor:
     """``[N, 3, H, W]`` -> luma ``[N, 1, H, W]`` with torchvision's weights."""
-    return sum(w * x[:, i : i + 1] for i, w in enumerate(_GRAY))
+    return cast(Tensor, sum(w * x[:, i : i + 1] for i, w in enumerate(_GRAY)))  # never the 0
 
 
 def _blend(x: Tensor, other: Tensor, factor: Tensor) -> Tensor:

@@ -132,10 +132,10 @@ def fill_legacy(raw: dict[str, Any], path: Path) -> dict[str, Any]:
         if isinstance(node, dict) and name not in node:
             node[name] = value
             filled.append(f"{key}={value}")
-    for i, entry in enumerate((raw.get("datasets") or []) if predates_same_city else []):
-        for key, value in LEGACY_DATASET.get(
-            entry.get("type") if isinstance(entry, dict) else "", {}
-        ).items():
+    datasets = raw.get("datasets") if predates_same_city else None
+    for i, entry in enumerate(datasets if isinstance(datasets, list) else []):
+        kind = entry.get("type") if isinstance(entry, dict) else None
+        for key, value in (LEGACY_DATASET.get(kind, {}) if isinstance(kind, str) else {}).items():
             if key not in entry:
                 entry[key] = value
                 filled.append(f"datasets.{i}.{key}={value}")

@@ -36,11 +36,11 @@ class CovisGraph:
         """Build from a symmetric boolean adjacency (dense ``[N, N]`` or scipy sparse)."""
         import scipy.sparse as sp
 
-        adj = sp.csr_matrix(adj)
-        adj.setdiag(False)
-        adj.eliminate_zeros()
+        csr = sp.csr_matrix(adj)
+        csr.setdiag(False)
+        csr.eliminate_zeros()
         nbrs = [
-            set(adj.indices[adj.indptr[i] : adj.indptr[i + 1]].tolist()) for i in range(len(refs))
+            set(csr.indices[csr.indptr[i] : csr.indptr[i + 1]].tolist()) for i in range(len(refs))
         ]
         return cls(refs, nbrs, key)
 
@@ -75,8 +75,8 @@ class CovisGraph:
         self, rng: np.random.Generator, size: int, banned: set[int], tries: int = 30
     ) -> list[int] | None:
         """A random clique of ``size`` images avoiding ``banned`` (None after ``tries`` tries)."""
-        starts = np.flatnonzero(self.degrees() >= size - 1)
-        starts = [int(s) for s in starts if int(s) not in banned]
+        eligible = np.flatnonzero(self.degrees() >= size - 1)
+        starts = [int(s) for s in eligible if int(s) not in banned]
         if not starts:
             return None
         for _ in range(tries):

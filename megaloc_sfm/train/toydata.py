@@ -185,7 +185,8 @@ def make_msls(root: Path, photos: list[np.ndarray], per_place: int = 4, seed: in
     (places 200 m apart), half in database/, half in query/."""
     rng = np.random.default_rng(seed)
     city = root / "train_val" / "toytown"
-    rows = {"database": [], "query": []}
+    # per image: key, easting, northing, sequence key, view direction
+    rows: dict[str, list[tuple[str, float, float, str, float]]] = {"database": [], "query": []}
     for i, ph in enumerate(photos):
         for j in range(per_place):
             sub = "database" if j % 2 == 0 else "query"

@@ -13,9 +13,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..models.dinov2 import PATCH
+from ..models.megaloc import MegaLoc
 
 
-def trainable_prefixes(model: nn.Module, blocks: int = 4) -> tuple[str, ...]:
+def trainable_prefixes(model: MegaLoc, blocks: int = 4) -> tuple[str, ...]:
     """State-dict prefixes of the trained tensors (``backbone.blocks.8.`` ... ``aggregator.``)."""
     depth = len(model.backbone.blocks)
     if not 0 <= blocks <= depth:
@@ -27,7 +28,7 @@ def trainable_prefixes(model: nn.Module, blocks: int = 4) -> tuple[str, ...]:
     )
 
 
-def set_trainable(model: nn.Module, blocks: int = 4) -> list[str]:
+def set_trainable(model: MegaLoc, blocks: int = 4) -> list[str]:
     """Freeze everything but the trained parts; return the trained parameter names."""
     prefixes = trainable_prefixes(model, blocks)
     names = []
@@ -38,7 +39,7 @@ def set_trainable(model: nn.Module, blocks: int = 4) -> list[str]:
     return names
 
 
-def set_dropout(model: nn.Module, p: float) -> int:
+def set_dropout(model: MegaLoc, p: float) -> int:
     """Set the probability of SALAD's two dropout layers (active in train mode only);
     return how many were set."""
     layers = [m for m in model.aggregator.agg.modules() if isinstance(m, nn.Dropout)]
@@ -47,7 +48,7 @@ def set_dropout(model: nn.Module, p: float) -> int:
     return len(layers)
 
 
-def forward_train(model: nn.Module, x: torch.Tensor, blocks: int = 4) -> torch.Tensor:
+def forward_train(model: MegaLoc, x: torch.Tensor, blocks: int = 4) -> torch.Tensor:
     """MegaLoc's forward with the frozen prefix under ``torch.no_grad()``.
 
     ``x``: normalised images ``[B, 3, H, W]``. Returns unit-norm descriptors

@@ -126,8 +126,8 @@ class ValidationSet:
         model.train(was_training)
         k = max(self.ns)
         # megaloc-eval's top-k: ties by lower index, a query's own file excluded
-        _, ranked = topk(q, d, k, exclude=torch.from_numpy(self.own), device=device)
-        ranked = ranked.numpy()
+        _, top = topk(q, d, k, exclude=torch.from_numpy(self.own), device=device)
+        ranked = top.numpy()
         first = first_positive_rank(ranked, self.positives)  # -1 for queries without positive
         if self.conf["without_positive"] == "skip":
             first = first[[i for i, p in enumerate(self.positives) if len(p)]]

@@ -139,15 +139,27 @@ class GroupSource(TrainSource):
         return sample_groups(rng, self.groups, places, per_place)
 
 
-def need_int(conf: dict[str, Any], key: str, where: str, low: int = 1) -> None:
-    """``conf[key]`` is an integer of at least ``low`` (a string of digits is converted);
-    else DatasetError naming ``where.key``."""
+def need_int(
+    conf: dict[str, Any],
+    key: str,
+    where: str,
+    low: int = 1,
+    optional: bool = False,
+    what: str = "",
+) -> None:
+    """``conf[key]`` is an integer of at least ``low`` (a string of digits is converted),
+    or null when ``optional``; else DatasetError naming ``where.key`` (and ``what`` the
+    integer counts, e.g. iterations)."""
     value = conf[key]
+    if value is None and optional:
+        return
     if isinstance(value, str):
         with contextlib.suppress(ValueError):
             value = conf[key] = int(value)
     if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):
-        raise DatasetError(f"{where}.{key} must be an integer >= {low}, got {value!r}")
+        kind = f"a number of {what}" if what else "an integer"
+        null = ", or null" if optional else ""
+        raise DatasetError(f"{where}.{key} must be {kind} >= {low}{null}, got {value!r}")
 
 
 def need_number(

@@ -27,11 +27,25 @@ its place holds the images within ``radius`` (25 m) of it, facing within
 from at least ``min_sequences`` sequences. A quadruplet takes its images from
 as many different sequences as possible.
 
-Batches: with ``descriptors`` (an hloc-style global-descriptor .h5 whose
-names are image paths relative to ``root``, e.g. written by ``megaloc-extract
-root``), a sub-batch gathers similar-looking places at least ``place_spacing``
-apart (CliqueMining-style hard places, see ``sampler.hard_place_batch``);
-otherwise places are random.
+Batches: a sub-batch gathers similar-looking places at least
+``place_spacing`` apart (CliqueMining-style hard places, see
+``sampler.hard_place_batch``) when place descriptors are in force, else
+random places. Descriptors come from two options, alone or together:
+
+- ``descriptors``: an hloc-style global-descriptor .h5 whose names are image
+  paths relative to ``root`` (e.g. written by ``megaloc-extract root``),
+  extracted before training; a place's descriptor is the L2-normalised mean
+  of its images'. Alone, it is in force for the whole run.
+- ``refresh_every: N`` (iterations): as CliqueMining trains, the model being
+  trained describes the places anew at iterations 0, N, 2N, ... (with a
+  ``descriptors`` file, that file is in force until iteration N, and the first
+  refresh is at N). A refresh describes ``refresh_places`` places drawn at
+  random (seeded by the run's seed and the iteration) among those with at
+  least ``train.images_per_place`` images (null: all of them), each by its
+  first ``refresh_images`` images (averaged, L2-normalised), and the sub-batches
+  until the next refresh are mined among those places only (see
+  :mod:`megaloc_sfm.train.mining`, which runs it in the training loop).
+  ``refresh_every: null`` (the default) never refreshes.
 """
 
 from __future__ import annotations
@@ -75,6 +89,10 @@ default_conf: dict[str, Any] = {
     "min_sequences": 2,
     "descriptors": None,
     "hard_pool": 4,
+    # hard-place mining with the model being trained (None: never; see the module doc)
+    "refresh_every": None,
+    "refresh_places": 10000,
+    "refresh_images": 1,
 }
 
 
@@ -210,6 +228,22 @@ class MSLSSource(TrainSource):
         self.descriptors = None
         if conf["descriptors"]:
             self.descriptors = self._place_descriptors(Path(conf["descriptors"]), root)
+        # descriptors of a refresh (train.mining): places[pool] described by the model
+        self.pool: np.ndarray | None = None
+        self.pool_descriptors: np.ndarray | None = None
+
+    def set_mining(self, pool: np.ndarray, descriptors: np.ndarray) -> None:
+        """Mine the next sub-batches among ``places[pool]`` (``pool`` ``[M]`` indices of
+        usable places), described by ``descriptors`` ``[M, D]`` (unit-norm rows, or zero
+        for a place none of whose images could be read)."""
+        if len(pool) != len(descriptors):
+            raise ValueError(f"{len(pool)} places and {len(descriptors)} descriptors")
+        self.pool = np.asarray(pool, np.int64)
+        self.pool_descriptors = np.asarray(descriptors, np.float32)
+
+    def mining_images(self, place: int, count: int) -> list[ImageRef]:
+        """The images that describe place ``place`` in a refresh: its first ``count``."""
+        return [ref for ref, _ in self.places[place][1][:count]]
 
     def _place_descriptors(self, path: Path, root: Path) -> np.ndarray:
         from ...io.h5 import read_descriptors
@@ -219,8 +253,8 @@ class MSLSSource(TrainSource):
         out = np.zeros((len(self.places), desc.shape[1]), np.float32)
         missing = 0
         for p, (_, members) in enumerate(self.places):
-            rows = [index.get(ref.path.relative_to(root).as_posix()) for ref, _ in members]
-            rows = [r for r in rows if r is not None]
+            found = [index.get(ref.path.relative_to(root).as_posix()) for ref, _ in members]
+            rows = [r for r in found if r is not None]
             missing += len(members) - len(rows)
             if rows:
                 v = desc[rows].mean(0)
@@ -249,6 +283,18 @@ class MSLSSource(TrainSource):
     def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
         self.check(places, per_place)
         usable = self.usable(per_place)
+        if self.pool is not None:
+            assert self.pool_descriptors is not None
+            picked = hard_place_batch(
+                rng,
+                self.pool_descriptors,
+                self.positions[self.pool],
+                places,
+                self.conf["place_spacing"],
+                self.conf["hard_pool"],
+            )
+            chosen = self.pool[picked].tolist()
+            return [spread_sequences(rng, self.places[p][1], per_place) for p in chosen]
         if self.descriptors is not None:
             picked = hard_place_batch(
                 rng,
@@ -305,6 +351,9 @@ def check_conf(conf: dict[str, Any], where: str) -> None:
     for key in ("min_images", "min_sequences", "hard_pool"):
         need_int(conf, key, where)
     need_path(conf, "descriptors", where, "a descriptor file (.h5), or null", optional=True)
+    need_int(conf, "refresh_every", where, optional=True, what="iterations")
+    need_int(conf, "refresh_places", where, optional=True, what="places")
+    need_int(conf, "refresh_images", where)
 
 
 def _degrees(value: float) -> bool:
