@@ -139,7 +139,7 @@ def input_differences(preset: str, folder: Path) -> dict[str, dict]:
             worst, inner = max(worst, w), max(inner, w_in)
             if name == "fast":
                 shape = tuple(exact.shape[-2:])
-                small, size = read_image_reduced(f, min_hw=lambda h, w, s=shape: s)
+                small, size, _ = read_image_reduced(f, min_hw=lambda h, w, s=shape: s)
                 reduced += small.shape[1] < size[0]
         out[name] = {
             "psnr_min_db": round(min(psnr), 1),

@@ -80,6 +80,13 @@ def validate(conf: Mapping[str, Any]) -> None:
             f"preprocessing.interpolation {p['interpolation']!r} is not supported; use one of "
             f"{', '.join(INTERPOLATIONS)}"
         )
+    if p["jpeg_draft"] and (p["interpolation"] not in DRAFT_INTERPOLATIONS or not p["antialias"]):
+        raise ConfigError(
+            "preprocessing.jpeg_draft needs an antialiased resize (interpolation "
+            f"{' or '.join(DRAFT_INTERPOLATIONS)}, antialias true), not interpolation "
+            f"{p['interpolation']!r} with antialias {str(p['antialias']).lower()}: the smaller "
+            "decode would change the input far more; set preprocessing.jpeg_draft=false"
+        )
     if p["resize_uint8"] and p["interpolation"] not in UINT8_INTERPOLATIONS:
         raise ConfigError(
             f"preprocessing.resize_uint8 works with interpolation "
@@ -97,6 +104,9 @@ INTERPOLATIONS = ("bilinear", "bicubic", "area", "nearest")
 #: the one that ``preprocessing.resize_uint8`` runs on 8-bit pixels (within 1/255 of the
 #: float resize; bicubic's overshoot, clamped to 8 bits, moves pixels by up to 14/255)
 UINT8_INTERPOLATIONS = ("bilinear",)
+#: those that ``preprocessing.jpeg_draft`` works with (antialiased: a JPEG decoded at 1/k
+#: scale is then resampled as the whole file would be)
+DRAFT_INTERPOLATIONS = ("bilinear", "bicubic")
 #: the integer settings and their smallest value
 _INTEGERS = {"batch_size": 1, "num_workers": 0, "fold_every": 1}
 #: the flags, ``group.key`` for those of a group
@@ -171,25 +181,32 @@ def target_size(height: int, width: int, prep: Mapping[str, Any]) -> tuple[int, 
 
 
 def preprocess(
-    image: np.ndarray, conf: Mapping[str, Any], full_hw: tuple[int, int] | None = None
+    image: np.ndarray,
+    conf: Mapping[str, Any],
+    full_hw: tuple[int, int] | None = None,
+    orientation: int = 1,
 ) -> torch.Tensor:
     """``uint8 [H, W, 3]`` RGB -> normalised float ``[3, H', W']`` (see :func:`target_size`).
 
-    ``conf`` is the stage conf or its ``preprocessing`` part. ``full_hw``: the ``(H, W)``
-    of the file when ``image`` is it decoded at 1/k scale (:func:`load_image`): the input
-    gets the size of the whole file, each of its pixels sampled where the whole file's
-    would be (the decoded image spans ``H / k`` rows, its last one only partly). With
-    ``resize_uint8`` the resize runs on the 8-bit pixels (torch's uint8 kernels, rounded
-    to 8 bits: within 1/255 of the float resize, several times faster for large images).
+    ``conf`` is the stage conf or its ``preprocessing`` part. ``full_hw`` and
+    ``orientation``: for an image that :func:`load_image` decoded at 1/k scale, as stored
+    in the file, the upright ``(H, W)`` of the file and the EXIF orientation to turn it by
+    (after resizing). The input gets the size of the whole file, each of its pixels
+    sampled where the whole file's would be (the decoded image spans ``H / k`` rows, its
+    last one only partly). With ``resize_uint8`` the resize runs on the 8-bit pixels
+    (torch's uint8 kernels, rounded to 8 bits: within 1/255 of the float resize, several
+    times faster for large images).
     """
     prep = conf.get("preprocessing", conf)
     h, w = image.shape[:2]
-    full_h, full_w = full_hw or (h, w)
-    size = target_size(full_h, full_w, prep)
+    full = full_hw or (h, w)
+    size = target_size(full[0], full[1], prep)  # upright
+    if orientation in (5, 6, 7, 8):  # sizes as stored: the turn swaps them
+        size, full = (size[1], size[0]), (full[1], full[0])
     scale = None
-    if (full_h, full_w) != (h, w):
-        k = 2 ** round(math.log2(max(full_h / h, full_w / w)))  # Pillow's 2, 4 or 8
-        scale = (size[0] * k / full_h, size[1] * k / full_w)
+    if full != (h, w):
+        k = 2 ** round(math.log2(max(full[0] / h, full[1] / w)))  # Pillow's 2, 4 or 8
+        scale = (size[0] * k / full[0], size[1] * k / full[1])
         # one more row and column (copies of the last), so that the sampled size, the floor
         # of (h + 1) * scale, is never under the input size (h * scale may round under it)
         image = np.pad(image, ((0, 1), (0, 1), (0, 0)), mode="edge")
@@ -202,7 +219,20 @@ def preprocess(
             x = _resize(x, size, prep, scale)
     mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
-    return (x - mean) / std
+    return turn((x - mean) / std, orientation)
+
+
+def turn(x: torch.Tensor, orientation: int) -> torch.Tensor:
+    """``[..., H, W]`` as stored -> upright, for an EXIF orientation 1 to 8 (as Pillow's
+    ``exif_transpose`` turns an image: 6 is a quarter turn clockwise)."""
+    if orientation in (5, 6, 7, 8):
+        x = x.transpose(-1, -2)
+        orientation -= 4  # then 6 flips left-right, 7 both ways, 8 top-bottom
+    if orientation in (2, 3):
+        x = x.flip(-1)
+    if orientation in (3, 4):
+        x = x.flip(-2)
+    return x.contiguous()
 
 
 def _resize(
@@ -237,7 +267,7 @@ def load_image(path: str | Path, conf: Mapping[str, Any]) -> tuple[torch.Tensor,
     def wanted(h: int, w: int) -> tuple[int, int]:
         return target_size(h, w, prep)
 
-    image, (w, h) = read_image_reduced(
+    image, (w, h), orientation = read_image_reduced(
         path, exif_orientation=orient, min_hw=wanted if prep.get("jpeg_draft") else None
     )
-    return preprocess(image, prep, (h, w)), (w, h)
+    return preprocess(image, prep, (h, w), orientation), (w, h)

@@ -29,6 +29,7 @@ from megaloc_sfm.weights import resolve_weights
 PORTRAIT = "sacre_coeur/02928139_3448003521.jpg"  # 780x1063
 LANDSCAPE = "sacre_coeur/03903474_1471484089.jpg"  # 1080x695
 STREET = "lund/images/01.jpg"  # 1024x768
+ODD = "sacre_coeur/17295357_9106075285.jpg"  # 1013x673: both sides odd
 #: the keys every descriptor file recorded before resize_uint8 and jpeg_draft existed
 EARLIER_KEYS = {"resize", "resize_max", "resize_force", "interpolation", "antialias"}
 EARLIER_KEYS |= {"exif_orientation"}
@@ -95,28 +96,43 @@ def test_jpeg_draft_decodes_smaller(phone: dict[str, Path]) -> None:
     def square(h: int, w: int) -> tuple[int, int]:
         return (322, 322)
 
-    small, size = read_image_reduced(phone["upright"], min_hw=square)
-    assert size == (4032, 3024)
+    small, size, orientation = read_image_reduced(phone["upright"], min_hw=square)
+    assert size == (4032, 3024) and orientation == 1
     assert small.shape == (756, 1008, 3)  # 1/4 scale: 1/8 would be under 2 x 322
     assert min(small.shape[:2]) >= DRAFT_MARGIN * 322
-    small, size = read_image_reduced(phone["turned"], min_hw=square)
-    assert size == (3024, 4032) and small.shape == (1008, 756, 3)  # upright, still 1/4
+    small, size, orientation = read_image_reduced(phone["turned"], min_hw=square)
+    assert size == (3024, 4032)  # the upright size of the file
+    assert small.shape == (756, 1008, 3) and orientation == 6  # as stored, still to turn
     # a turned file is asked for its stored sides: upright 896 x 672 -> stored width >= 1792,
     # height >= 1344: 1/2 scale (asked unturned, height >= 1792 would forbid it)
     tall = get_conf("megaloc-max896")["preprocessing"]
-    small, size = read_image_reduced(phone["turned"], min_hw=lambda h, w: target_size(h, w, tall))
-    assert small.shape == (2016, 1512, 3) and size == (3024, 4032)
-    full, size = read_image_reduced(phone["upright"])  # without min_hw: the whole image
-    assert full.shape == (3024, 4032, 3)
+    small, size, _ = read_image_reduced(
+        phone["turned"], min_hw=lambda h, w: target_size(h, w, tall)
+    )
+    assert small.shape == (1512, 2016, 3) and size == (3024, 4032)
+    full, size, orientation = read_image_reduced(phone["turned"])  # no min_hw: whole, upright
+    assert full.shape == (4032, 3024, 3) and size == (3024, 4032) and orientation == 1
 
 
 def test_jpeg_draft_leaves_other_formats_whole(data_dir: Path, tmp_path: Path) -> None:
     png = tmp_path / "street.png"
     Image.open(data_dir / STREET).save(png)
-    small, size = read_image_reduced(png, min_hw=lambda h, w: (126, 126))
+    small, size, _ = read_image_reduced(png, min_hw=lambda h, w: (126, 126))
     assert small.shape == (768, 1024, 3) and size == (1024, 768)
-    small, _ = read_image_reduced(data_dir / STREET, min_hw=lambda h, w: (126, 126))
+    small, _, _ = read_image_reduced(data_dir / STREET, min_hw=lambda h, w: (126, 126))
     assert small.shape == (384, 512, 3)  # the JPEG itself: 1/2 scale
+
+
+def test_jpeg_draft_decodes_phone_multi_picture_files_smaller(phone, tmp_path: Path) -> None:
+    """Phones write multi-picture JPEGs (MPO: a depth or gain map after the photo), named
+    .jpg; Pillow opens them as MPO, and they are decoded smaller as JPEGs are."""
+    mpo = tmp_path / "phone.jpg"
+    photo = Image.open(phone["upright"])
+    depth = photo.convert("L").resize((320, 240))  # a second picture, as a depth map is
+    photo.save(mpo, format="MPO", save_all=True, append_images=[depth], quality=90)
+    assert Image.open(mpo).format == "MPO"
+    small, size, _ = read_image_reduced(mpo, min_hw=lambda h, w: (322, 322))
+    assert small.shape == (756, 1008, 3) and size == (4032, 3024)
 
 
 @pytest.mark.parametrize("preset", ["megaloc-fast", "megaloc-max322-fast", "megaloc-max1024-fast"])
@@ -128,12 +144,33 @@ def test_fast_presets_keep_the_input_size(preset: str, phone: dict[str, Path]) -
         assert size_a == size_b and a.shape == b.shape  # from the file's size, not the decode
 
 
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_fast_input_of_a_turned_photo_near_the_exact_one(
+    orientation: int, data_dir: Path, tmp_path: Path
+) -> None:
+    """Every EXIF orientation of a photo with odd sides (1013 x 673: decoded 507 x 337, the
+    last row and column half a block): the fast input is as near the exact one as the
+    upright photo's. Turned before resizing, the partial row or column would land at the
+    top or left and shift the input by up to a pixel (30 to 46 levels off the border, 2.4
+    to 4.3 on average, against 7.1 and 0.62 here)."""
+    img = Image.open(data_dir / ODD)
+    exif = img.getexif()
+    exif[0x0112] = orientation
+    path = tmp_path / "o.jpg"
+    img.save(path, quality=95, exif=exif)
+    a, size_a = load_image(path, get_conf("megaloc-168"))
+    b, size_b = load_image(path, get_conf("megaloc-168-fast"))
+    assert size_a == size_b == ((673, 1013) if orientation >= 5 else (1013, 673))
+    d = ((a - b) * STD).abs() * 255
+    assert float(d[:, 1:-1, 1:-1].max()) < 10.0 and float(d.mean()) < 1.0, orientation
+
+
 def test_fast_input_near_the_exact_one(data_dir: Path) -> None:
     """A real photo decoded at 1/2 scale for a 168-pixel input: close to the exact input.
     Its 695 rows decode to 348, the last one half a block: resized as 348 whole rows the
     input would be shifted by up to a pixel at the bottom (42.8 dB), mis-oriented far off."""
     path = data_dir / LANDSCAPE
-    small, _ = read_image_reduced(path, min_hw=lambda h, w: (168, 168))
+    small, _, _ = read_image_reduced(path, min_hw=lambda h, w: (168, 168))
     assert small.shape[:2] == (348, 540)
     a, _ = load_image(path, get_conf("megaloc-168"))
     b, _ = load_image(path, get_conf("megaloc-168-fast"))
@@ -155,6 +192,9 @@ def test_presets_and_checks() -> None:
     assert not get_conf("megaloc")["preprocessing"]["jpeg_draft"]
     with pytest.raises(ConfigError, match=r"preprocessing\.resize_uint8 works with interpolation"):
         get_conf({"preprocessing": {"resize_uint8": True, "interpolation": "bicubic"}})
+    for bad in ({"interpolation": "area"}, {"antialias": False}):
+        with pytest.raises(ConfigError, match=r"preprocessing\.jpeg_draft needs an antialiased"):
+            get_conf({"preprocessing": {"jpeg_draft": True, **bad}})
     with pytest.raises(ConfigError, match=r"preprocessing\.jpeg_draft must be true or false"):
         get_conf({"preprocessing": {"jpeg_draft": "yes"}})
     with pytest.raises(ConfigError, match="each also with -fast"):

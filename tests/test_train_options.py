@@ -219,6 +219,23 @@ def test_resume_refuses_other_settings_in_one_line(tmp_path, folders):
     assert "config.yaml: --lr / train.lr must be a positive number" in str(caught.value)
 
 
+@pytest.mark.parametrize(
+    "datasets",
+    [5, [{"type": ["gsv_cities"], "root": "/d"}], ["gsv_cities"]],
+    ids=["a number", "a type that is a list", "an entry that is a string"],
+)
+def test_resume_of_a_hand_broken_older_config_is_one_line(tmp_path, datasets):
+    """An older run's config.yaml (no ``init``: its defaults are filled in) whose datasets
+    were edited into something else is refused in one line, not with a TypeError."""
+    from megaloc_sfm.errors import UserError
+    from megaloc_sfm.train.resume import resume_conf
+
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump({"datasets": datasets}))
+    with pytest.raises(UserError) as caught:
+        resume_conf(tmp_path, {})
+    assert "\n" not in str(caught.value) and "datasets" in str(caught.value)
+
+
 def test_resume_and_overwrite_together_refused(tmp_path, folders, capsys):
     from megaloc_sfm.cli.train import main
 

@@ -130,20 +130,23 @@ _SWAPPING = (5, 6, 7, 8)
 DRAFT_MARGIN = 2
 
 
-def _draft(img: Any, min_hw: tuple[int, int], exif_orientation: bool) -> None:
-    """Let Pillow decode a JPEG at 1/2, 1/4 or 1/8 scale (in the DCT domain) while both
-    stored sides stay at least ``DRAFT_MARGIN`` times ``min_hw`` (upright ``(H, W)``)."""
-    if img.format != "JPEG":
-        return
+def _draft(img: Any, min_hw: tuple[int, int], orientation: int) -> bool:
+    """Let Pillow decode a JPEG (or a phone's multi-picture JPEG, MPO) at 1/2, 1/4 or 1/8
+    scale (in the DCT domain) while both stored sides stay at least ``DRAFT_MARGIN`` times
+    ``min_hw`` (upright ``(H, W)``); whether it will be decoded smaller."""
+    if img.format not in ("JPEG", "MPO"):
+        return False
+    size = img.size
     h, w = (DRAFT_MARGIN * int(v) for v in min_hw)
-    turned = exif_orientation and img.getexif().get(_ORIENTATION) in _SWAPPING
-    img.draft(img.mode, (h, w) if turned else (w, h))  # Pillow's (width, height)
+    img.draft(img.mode, (h, w) if orientation in _SWAPPING else (w, h))  # (width, height)
+    return img.size != size
 
 
 def _read_pil(
     path: Path, exif_orientation: bool, min_hw: Callable[[int, int], tuple[int, int]] | None
-) -> tuple[np.ndarray, tuple[int, int]]:
-    """Decode with Pillow: ``(uint8 [H, W, 3] RGB, upright (width, height) of the file)``."""
+) -> tuple[np.ndarray, tuple[int, int], int]:
+    """Decode with Pillow: ``(uint8 [H, W, 3] RGB, upright (width, height) of the file, the
+    EXIF orientation still to apply)`` (see :func:`read_image_reduced`)."""
     from PIL import ImageOps
 
     with open_header(path) as img:
@@ -151,21 +154,24 @@ def _read_pil(
         if big is not None:
             raise big  # refused before its pixels are decoded
         width, height = img.size
-        if exif_orientation and img.getexif().get(_ORIENTATION) in _SWAPPING:
+        tag = img.getexif().get(_ORIENTATION, 1) if exif_orientation else 1
+        orientation = tag if isinstance(tag, int) and 2 <= tag <= 8 else 1
+        if orientation in _SWAPPING:
             width, height = height, width
-        if min_hw is not None:
-            _draft(img, min_hw(height, width), exif_orientation)
+        reduced = min_hw is not None and _draft(img, min_hw(height, width), orientation)
         img.load()  # decodes everything: a truncated file raises here
-        if exif_orientation:
+        if exif_orientation and not reduced:
             ImageOps.exif_transpose(img, in_place=True)  # no copy of an upright image
+            orientation = 1
         if img.mode in ("RGB", "L", "LA", "RGBA"):
-            return to_rgb8(np.asarray(img)), (width, height)
-        if img.mode.startswith(("I", "F")):
+            arr = np.asarray(img)
+        elif img.mode.startswith(("I", "F")):
             arr = np.asarray(img)
             if img.mode.startswith("I;16") or img.mode == "I":
                 arr = arr.astype(np.int64)
-            return to_rgb8(arr), (width, height)
-        return to_rgb8(np.asarray(img.convert("RGB"))), (width, height)
+        else:
+            arr = np.asarray(img.convert("RGB"))
+        return to_rgb8(arr), (width, height), orientation
 
 
 def _read_cv2(path: Path, exif_orientation: bool) -> np.ndarray | None:
@@ -204,7 +210,7 @@ def read_image(path: str | Path, *, exif_orientation: bool = True) -> np.ndarray
     Raises:
         ImageReadError naming the file when it cannot be decoded.
     """
-    return read_image_reduced(path, exif_orientation=exif_orientation)[0]
+    return read_image_reduced(path, exif_orientation=exif_orientation)[0]  # upright: whole
 
 
 def read_image_reduced(
@@ -212,7 +218,7 @@ def read_image_reduced(
     *,
     exif_orientation: bool = True,
     min_hw: Callable[[int, int], tuple[int, int]] | None = None,
-) -> tuple[np.ndarray, tuple[int, int]]:
+) -> tuple[np.ndarray, tuple[int, int], int]:
     """Read one image as :func:`read_image` does, a JPEG possibly decoded smaller.
 
     With ``min_hw`` (upright ``(H, W)`` of the file -> the ``(H, W)`` it will be resized
@@ -222,16 +228,21 @@ def read_image_reduced(
     Other formats are decoded whole.
 
     Returns:
-        ``(uint8 [h, w, 3] RGB, (W, H))``: the pixels and the upright size of the file
-        (``(w, h) == (W, H)`` unless the JPEG was decoded smaller).
+        ``(uint8 [h, w, 3] RGB, (W, H), orientation)``: the pixels, the upright size of the
+        file, and the EXIF orientation (2 to 8) that the pixels still need, 1 when they are
+        upright. A JPEG decoded smaller comes as stored in the file, so that it can be
+        resized there first (its last row and column are partial pixels, which a turn
+        would move to the top or left; ``extract_conf.turn`` turns it after); anything
+        else comes upright, with orientation 1 and ``(w, h) == (W, H)``.
     """
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
     if not path.is_file():
         raise ImageReadError(f"image not found: {path}")
+    orientation = 1
     try:
-        out, size = _read_pil(path, exif_orientation, min_hw)
+        out, size, orientation = _read_pil(path, exif_orientation, min_hw)
     except ImageReadError:
         raise
     except (UnidentifiedImageError, ValueError, TypeError) as err:
@@ -252,4 +263,4 @@ def read_image_reduced(
         out = out.copy()
     if out.shape[0] == 0 or out.shape[1] == 0:
         raise ImageReadError(f"cannot read image {path}: it has no pixels")
-    return out, size
+    return out, size, orientation
