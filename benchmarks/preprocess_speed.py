@@ -25,9 +25,12 @@ no fine detail): PSNR and the largest difference, in 8-bit levels, from the exac
 the 322 / 224 / 168 presets (at 168 these photos are decoded at 1/2 scale, at 322 and 224
 whole), next to the same measure for each photo saved again as a quality-90 JPEG (the size of
 the change a photo's JPEG compression makes anyway). With ``--weights``, also the cosine
-between the exact and the fast descriptors of each photo.
+between the exact and the fast descriptors of each photo, and with ``--extract N`` the wall
+time of a whole ``extract.run`` (bf16, as megaloc-extract runs it) over N phone-size copies,
+``megaloc`` against ``megaloc-fast``: the model and the reading processes then share the
+machine's cores, as they do for a user of a CPU-only machine.
 
-    python benchmarks/preprocess_speed.py [--weights W] \
+    python benchmarks/preprocess_speed.py [--weights W [--extract 32]] \
         [--json benchmarks/results/preprocess_speed_cpu.json]
 """
 
@@ -173,6 +176,36 @@ def descriptor_cosines(weights: str, preset: str) -> dict[str, float]:
     return out
 
 
+def extraction_seconds(
+    weights: str, files: list[Path], names: tuple[str, ...], rounds: int, workers: int
+) -> dict[str, float]:
+    """Wall seconds of a whole ``extract.run`` over ``files`` (bf16, batch 8, ``workers``
+    reading processes, the model loaded once) per preset variant, the best of ``rounds``
+    alternating rounds, each into a new file."""
+    from megaloc_sfm.extract import get_conf, run
+    from megaloc_sfm.weights import load_megaloc
+
+    model, info = load_megaloc(weights, "cpu")
+    best = dict.fromkeys(names, float("inf"))
+    with tempfile.TemporaryDirectory() as out:
+        for r in range(rounds):
+            for name in names:
+                conf = get_conf(name)
+                conf.update(precision="bf16", batch_size=8, num_workers=workers)
+                t0 = time.perf_counter()
+                report = run(
+                    conf,
+                    files[0].parent,
+                    Path(out) / f"{name}-{r}.h5",
+                    image_list=[f.name for f in files],
+                    model=model,
+                    weights_info=info,
+                )
+                assert report.ok and len(report.extracted) == len(files)
+                best[name] = min(best[name], time.perf_counter() - t0)
+    return {k: round(v, 1) for k, v in best.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -180,6 +213,9 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--loader-rounds", type=int, default=3)
     parser.add_argument("--weights", default=None, help="also compare descriptors (slow on CPU)")
+    parser.add_argument(
+        "--extract", type=int, default=0, help="with --weights: time megaloc-extract on N copies"
+    )
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     threads = torch.get_num_threads()
@@ -198,6 +234,14 @@ def main() -> None:
         rows["loader_images_per_s"] = {k: round(v, 1) for k, v in rates.items()}
         presets = ("megaloc", "megaloc-224", "megaloc-168")
         rows["input_vs_exact"] = {p: input_differences(p, Path(tmp)) for p in presets}
+        if args.weights and args.extract:
+            torch.set_num_threads(threads)  # as megaloc-extract runs: every core
+            files = phones if args.extract <= len(phones) else phone_copies(Path(tmp), args.extract)
+            rows["extract_seconds"] = extraction_seconds(
+                args.weights, files[: args.extract], ("megaloc", "megaloc-fast"), 2, args.workers
+            )
+            rows["extract_seconds"]["images"] = args.extract
+            torch.set_num_threads(1)
     for key in rows["ms_per_image"]:
         rows["ms_per_image"][key] = {k: round(v, 1) for k, v in rows["ms_per_image"][key].items()}
     if args.weights:
@@ -219,12 +263,19 @@ def main() -> None:
             {k: rows[k] for k in rows if k not in ("ms_per_image", "loader_images_per_s")}, indent=1
         )
     )
+    if "extract_seconds" in rows:
+        sec = rows["extract_seconds"]
+        print(
+            f"megaloc-extract (bf16) of {sec['images']} phone-size JPEGs: megaloc "
+            f"{sec['megaloc']} s, megaloc-fast {sec['megaloc-fast']} s "
+            f"({sec['megaloc'] / sec['megaloc-fast']:.2f}x)"
+        )
     if args.json:
         meta = {
             "date": date.today().isoformat(),
             "machine": platform.processor() or platform.machine(),
             "torch": torch.__version__,
-            "threads": 1,
+            "threads": 1,  # but the model's forwards (descriptors, extract): every core
             "workers": args.workers,
             "weights": args.weights or "",
         }
