@@ -251,6 +251,8 @@ def _resize(
     if scale is None:
         return F.interpolate(x[None], size=size, **kwargs)[0]
     out = F.interpolate(x[None], scale_factor=scale, recompute_scale_factor=False, **kwargs)[0]
+    if out.shape[-2] < size[0] or out.shape[-1] < size[1]:  # not with preprocess's padding
+        raise RuntimeError(f"resampling {tuple(x.shape)} by {scale} gave less than {size}")
     return out[:, : size[0], : size[1]]
 
 
