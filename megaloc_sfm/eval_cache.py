@@ -164,7 +164,13 @@ def describe(
 
                 device = extract.pick_device(ext_conf["device"])
                 model, weights_info = load_megaloc(weights, device=device)
-            logger.info("extracting %d descriptors of %s into %s", len(missing), image_dir, h5)
+            from .extract_io import journal_dir
+
+            # an interrupted run's journal: its descriptors are kept, so fewer may be left
+            upto = "up to " if journal_dir(h5).exists() else ""
+            logger.info(
+                "extracting %s%d descriptors of %s into %s", upto, len(missing), image_dir, h5
+            )
             report = extract.run(
                 ext_conf,
                 image_dir,

@@ -107,6 +107,35 @@ def test_stage_state_keeps_every_file_a_stage_wrote(tmp_path: Path) -> None:
     assert not again.owns("pairs", tmp_path / "pairs-megaloc.txt")
 
 
+def test_a_stage_run_again_says_why(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from megaloc_sfm.colmap.runner import Runner
+
+    out = tmp_path / "pairs.txt"
+
+    def body() -> dict:
+        out.write_text("a b\n")
+        return {}
+
+    caplog.set_level("INFO", logger="megaloc_sfm.colmap.runner")
+    for key, expected in [
+        ("k1", "stage pairs ...\n"),  # the first run: nothing to explain
+        ("k1", "stage pairs: up to date, skipped\n"),
+        ("k2", "stage pairs ... (again: its settings or inputs changed since it was built)\n"),
+    ]:
+        caplog.clear()
+        Runner(tmp_path, overwrite=False).stage("pairs", key, [out], body)
+        assert caplog.text.endswith(expected), caplog.text
+    out.unlink()
+    caplog.clear()
+    Runner(tmp_path, overwrite=False).stage("pairs", "k2", [out], body)
+    assert "stage pairs ... (again: pairs.txt missing)" in caplog.text
+    run = Runner(tmp_path, overwrite=False)
+    run.state.start("pairs", [out])  # as a run killed in the stage leaves it
+    caplog.clear()
+    Runner(tmp_path, overwrite=False).stage("pairs", "k2", [out], body)
+    assert "(again: an earlier run was cut short in it)" in caplog.text
+
+
 def test_database_size_estimate() -> None:
     """Per image the features at the cap and a quarter more (keypoints with a second
     orientation), 152 bytes each; per pair an eighth of the cap as matches, 16 bytes each."""

@@ -219,6 +219,36 @@ def test_resume_refuses_other_settings_in_one_line(tmp_path, folders):
     assert "config.yaml: --lr / train.lr must be a positive number" in str(caught.value)
 
 
+def test_resume_names_options_the_saved_run_predates(tmp_path):
+    """A run saved before msls.refresh_every existed, resumed with a --config file that sets it
+    (today's bundled train.yaml does): refused, saying why and how to resume."""
+    from megaloc_sfm.config import save_yaml
+    from megaloc_sfm.train.datasets.msls import default_conf as msls_defaults
+    from megaloc_sfm.train.options import normalise
+    from megaloc_sfm.train.resume import resume_conf
+
+    run = tmp_path / "run"
+    run.mkdir()
+    old_entry = {"type": "msls", **msls_defaults, "root": str(tmp_path)}
+    for key in ("refresh_every", "refresh_places", "refresh_images"):
+        del old_entry[key]  # the entry as an earlier version saved it
+    saved = normalise({"datasets": [{"type": "msls", "root": str(tmp_path)}]})
+    saved["datasets"] = [old_entry]
+    save_yaml(saved, run / "config.yaml")
+    resume_conf(run, {})  # alone: goes on as it began
+    bundled = {"datasets": [{"type": "msls", "root": str(tmp_path), "refresh_every": 1000}]}
+    with pytest.raises(ConfigError) as caught:
+        resume_conf(run, bundled)
+    message = str(caught.value)
+    assert "datasets.0.refresh_every 1000 (run: None)" in message
+    assert "config.yaml predates datasets.0.refresh_every (the run goes on without it)" in message
+    assert message.endswith(f"resume with --output {run} --resume alone.") and "\n" not in message
+    # an option the saved entry holds is refused without that explanation
+    with pytest.raises(ConfigError) as caught:
+        resume_conf(run, {"datasets": [{"type": "msls", "root": str(tmp_path), "radius": 5}]})
+    assert "datasets.0.radius 5" in str(caught.value) and "predates" not in str(caught.value)
+
+
 @pytest.mark.parametrize(
     "datasets",
     [5, [{"type": ["gsv_cities"], "root": "/d"}], ["gsv_cities"]],

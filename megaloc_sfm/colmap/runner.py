@@ -116,9 +116,10 @@ class Runner:
             self.seconds[name] = 0.0
             self.built[name] = float(self.state.data[name].get("seconds", 0.0))
             return dict(self.state.data[name].get("info", {}))
+        why = self.state.why_redone(name, key, outputs)
         owns = list(outputs if owns is None else owns)
         self.state.start(name, owns)
-        logger.info("stage %s ...", name)
+        logger.info("stage %s ...%s", name, f" (again: {why})" if why else "")
         tic = time.perf_counter()
         with Heartbeat(name):
             info = body()

@@ -87,6 +87,19 @@ class StageState:
             and all(Path(p).exists() for p in outputs)
         )
 
+    def why_redone(self, stage: str, key: str, outputs: Iterable[Path]) -> str:
+        """Why a recorded ``stage`` that :meth:`is_done` refuses runs again ("" when no run
+        recorded it)."""
+        entry = self.data.get(stage)
+        if not entry:
+            return ""
+        if entry.get("started"):
+            return "an earlier run was cut short in it"
+        if entry.get("key") != key:
+            return "its settings or inputs changed since it was built"
+        missing = [Path(p).name for p in outputs if not Path(p).exists()]
+        return f"{', '.join(missing)} missing" if missing else ""
+
     def owns(self, stage: str, path: Path) -> bool:
         """True when a run recorded ``path`` (a file in this folder) as written by ``stage``.
 

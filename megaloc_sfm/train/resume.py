@@ -153,6 +153,7 @@ def resume_conf(output: Path, user: dict[str, Any]) -> tuple[dict[str, Any], dic
     """
     path = output / ckpt.CONFIG_FILE
     raw = load_yaml(path)
+    saved_keys = _dataset_keys(raw)  # as written, before the legacy values are filled in
     if isinstance(raw, dict):
         fill_legacy(raw, path)
     try:
@@ -173,15 +174,44 @@ def resume_conf(output: Path, user: dict[str, Any]) -> tuple[dict[str, Any], dic
         else:
             refused += _differences(key, new, old)
     if refused:
+        newer = [
+            f"datasets.{i}.{k}"
+            for i, keys in enumerate(saved_keys)
+            for k in keys_of(mine, i)
+            if k not in keys and any(r.startswith(f"datasets.{i}.{k} ") for r in refused)
+        ]
+        why = (
+            f" The run's {path.name} predates {', '.join(newer)} (the run goes on without "
+            "it): a --config file that sets it, such as a newer bundled one, differs from it;"
+            f" resume with --output {output} --resume alone."
+            if newer
+            else ""
+        )
         raise ConfigError(
             f"--resume continues {output} with its saved {path.name}, and the command line "
             f"differs from it in: {'; '.join(refused)}. Drop those options (on resume only "
-            f"{', '.join(SAFE_ON_RESUME)} may change), or start a new run in another --output"
+            f"{', '.join(SAFE_ON_RESUME)} may change), or start a new run in another --output."
+            + why
         )
     for key, value in changes.items():
         logger.info("resuming with %s = %s (the run had %s)", key, value, lookup(saved, key))
         _assign(saved, key, value)
     return saved, changes
+
+
+def _dataset_keys(raw: Any) -> list[set[str]]:
+    """The option names each dataset entry of a saved config.yaml holds, as written."""
+    datasets = raw.get("datasets") if isinstance(raw, dict) else None
+    if not isinstance(datasets, list):
+        return []
+    return [set(d) if isinstance(d, dict) else set() for d in datasets]
+
+
+def keys_of(conf: dict[str, Any], index: int) -> list[str]:
+    """The option names of dataset entry ``index`` of a normalised conf ([] if none)."""
+    datasets = conf.get("datasets") or []
+    entry = full_dataset(datasets[index]) if index < len(datasets) else None
+    return list(entry) if isinstance(entry, dict) else []
 
 
 def current_best(best: dict[str, Any] | None, version: int) -> dict[str, Any] | None:
