@@ -142,6 +142,7 @@ def describe(
         per set ``(names_kept, float32 [N, D])``.
     """
     from . import extract
+    from .extract_io import journal_dir
     from .io.h5 import read_descriptors
 
     preset = str(conf["extract"])
@@ -164,8 +165,6 @@ def describe(
 
                 device = extract.pick_device(ext_conf["device"])
                 model, weights_info = load_megaloc(weights, device=device)
-            from .extract_io import journal_dir
-
             # an interrupted run's journal: its descriptors are kept, so fewer may be left
             upto = "up to " if journal_dir(h5).exists() else ""
             logger.info(

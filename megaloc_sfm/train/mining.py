@@ -212,8 +212,8 @@ class Mining:
             if isinstance(s, MSLSSource) and s.conf.get("refresh_every")
         }
         self.conf, self.info, self.device = conf, info, device
-        self.at: dict[int, int] = {}  # the refresh in force per source
-        self.pools: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # (pool, float16 [M, D])
+        # per source, the refresh in force: (its iteration, pool [M], float16 [M, D])
+        self.in_force: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
 
     def _every(self, index: int) -> tuple[int | None, bool]:
         source = self.targets.get(index)
@@ -261,17 +261,15 @@ class Mining:
             )  # fmt: skip
 
     def _set(self, index: int, step: int, pool: np.ndarray, desc16: np.ndarray) -> None:
-        self.at[index] = step
-        self.pools[index] = (pool, desc16)
+        self.in_force[index] = (step, pool, desc16)
         self.targets[index].set_mining(pool, desc16.astype(np.float32))
 
     def state(self) -> dict[int, dict[str, Any]]:
         """The descriptors in force, for the checkpoint: ``{source index: {at, pool [M]
         int64, descriptors [M, D] float16}}``."""
         return {
-            i: {"at": self.at[i], "pool": torch.from_numpy(pool),
-                "descriptors": torch.from_numpy(desc)}
-            for i, (pool, desc) in self.pools.items()
+            i: {"at": at, "pool": torch.from_numpy(pool), "descriptors": torch.from_numpy(desc)}
+            for i, (at, pool, desc) in self.in_force.items()
         }  # fmt: skip
 
     def restore(

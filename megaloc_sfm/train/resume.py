@@ -174,12 +174,7 @@ def resume_conf(output: Path, user: dict[str, Any]) -> tuple[dict[str, Any], dic
         else:
             refused += _differences(key, new, old)
     if refused:
-        newer = [
-            f"datasets.{i}.{k}"
-            for i, keys in enumerate(saved_keys)
-            for k in keys_of(mine, i)
-            if k not in keys and any(r.startswith(f"datasets.{i}.{k} ") for r in refused)
-        ]
+        newer = [k for k in (r.split(" ", 1)[0] for r in refused) if _predates(saved_keys, k)]
         why = (
             f" The run's {path.name} predates {', '.join(newer)} (the run goes on without "
             "it): a --config file that sets it, such as a newer bundled one, differs from it;"
@@ -207,11 +202,14 @@ def _dataset_keys(raw: Any) -> list[set[str]]:
     return [set(d) if isinstance(d, dict) else set() for d in datasets]
 
 
-def keys_of(conf: dict[str, Any], index: int) -> list[str]:
-    """The option names of dataset entry ``index`` of a normalised conf ([] if none)."""
-    datasets = conf.get("datasets") or []
-    entry = full_dataset(datasets[index]) if index < len(datasets) else None
-    return list(entry) if isinstance(entry, dict) else []
+def _predates(saved_keys: list[set[str]], key: str) -> bool:
+    """Whether ``key`` (``datasets.I.NAME``) is a dataset option that entry I of the saved
+    config.yaml (its :func:`_dataset_keys`) does not hold."""
+    parts = key.split(".")
+    if len(parts) != 3 or parts[0] != "datasets" or not parts[1].isdigit():
+        return False
+    i = int(parts[1])
+    return i < len(saved_keys) and parts[2] not in saved_keys[i]
 
 
 def current_best(best: dict[str, Any] | None, version: int) -> dict[str, Any] | None:

@@ -282,31 +282,23 @@ class MSLSSource(TrainSource):
 
     def sample(self, rng: np.random.Generator, places: int, per_place: int) -> list[list[ImageRef]]:
         self.check(places, per_place)
-        usable = self.usable(per_place)
-        if self.pool is not None:
-            assert self.pool_descriptors is not None
+        if self.pool is not None:  # a refresh's places and descriptors (train.mining)
+            candidates, descriptors = self.pool, self.pool_descriptors
+        else:
+            candidates = self.usable(per_place)
+            descriptors = None if self.descriptors is None else self.descriptors[candidates]
+        if descriptors is not None:
             picked = hard_place_batch(
                 rng,
-                self.pool_descriptors,
-                self.positions[self.pool],
-                places,
-                self.conf["place_spacing"],
-                self.conf["hard_pool"],
-            )
-            chosen = self.pool[picked].tolist()
-            return [spread_sequences(rng, self.places[p][1], per_place) for p in chosen]
-        if self.descriptors is not None:
-            picked = hard_place_batch(
-                rng,
-                self.descriptors[usable],
-                self.positions[usable],
+                descriptors,
+                self.positions[candidates],
                 places,
                 self.conf["place_spacing"],
                 self.conf["hard_pool"],
             )
         else:
-            picked = rng.choice(len(usable), size=places, replace=False).tolist()
-        return [spread_sequences(rng, self.places[usable[i]][1], per_place) for i in picked]
+            picked = rng.choice(len(candidates), size=places, replace=False).tolist()
+        return [spread_sequences(rng, self.places[candidates[i]][1], per_place) for i in picked]
 
 
 def select_cities(base: Path, cities: list[str] | None) -> list[str]:
