@@ -5,8 +5,9 @@
 
 Runs the whole pipeline (MegaLoc descriptors, pairs, SIFT, matching, incremental
 mapping) and prints where the model, summary.json and the top-down plot are. With ``--localize`` it
-then builds a reference from 8 photos and localizes the other 2 in it (a rerun
-resumes the models and refuses to replace poses.txt unless ``--overwrite``).
+then builds a reference from 8 photos, localizes the other 2 in it, and adds them to it
+with megaloc-extend (outputs/sacre_coeur/extended; a rerun resumes the models and refuses
+to replace poses.txt unless ``--overwrite``).
 Without reachable MegaLoc weights it stops with exit status 2 and says how to
 provide them (``--weights``, ``$MEGALOC_WEIGHTS`` or the Hugging Face cache).
 
@@ -26,6 +27,7 @@ HELD_OUT = ("02928139_3448003521.jpg", "10265353_3838484249.jpg")
 
 
 def main(argv: list[str] | None = None) -> int:
+    from megaloc_sfm.cli import extend as extend_cli
     from megaloc_sfm.cli import localize as localize_cli
     from megaloc_sfm.cli import sfm as sfm_cli
 
@@ -34,7 +36,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", default=None)
     p.add_argument("--num", type=int, default=5, help="MegaLoc pairs per image")
     p.add_argument("--max-image-size", type=int, default=800)
-    p.add_argument("--localize", action="store_true", help="also the 8 + 2 localization demo")
+    p.add_argument(
+        "--localize",
+        action="store_true",
+        help="also the 8 + 2 demo: localization, then megaloc-extend",
+    )
     p.add_argument(
         "--overwrite", action="store_true", help="replace an earlier run's poses.txt (--localize)"
     )
@@ -90,7 +96,13 @@ def main(argv: list[str] | None = None) -> int:
         loc += ["--weights", args.weights]
     if args.overwrite:
         loc.append("--overwrite")
-    return localize_cli.main(loc)
+    rc = localize_cli.main(loc)
+    if rc:
+        return rc
+    # the same 2 photos added to the 8-photo model, its poses kept
+    ext = ["--reference", str(ref), "--images", str(IMAGES), "--outputs"]
+    ext += [str(args.outputs / "extended"), "--num", "5"]
+    return extend_cli.main(ext + (["--weights", args.weights] if args.weights else []))
 
 
 if __name__ == "__main__":

@@ -84,7 +84,7 @@ def test_a_run_is_refused_while_localize_reads_the_model(
     with _held(out, shared=True) as lock:
         assert _run(small_images, out) == 1
         err = _one_line(capsys.readouterr().err)
-        assert f"a megaloc-localize is reading {out} (lock {lock})" in err
+        assert f"a megaloc-localize (or megaloc-extend) is reading {out} (lock {lock})" in err
     assert sorted(p.name for p in out.iterdir()) == [LOCK]
 
 

@@ -18,6 +18,7 @@ import pycolmap
 import pytest
 from conftest import PYCOLMAP_THREADS
 
+from megaloc_sfm.cli import extend as extend_cli
 from megaloc_sfm.cli import localize as localize_cli
 from megaloc_sfm.cli import sfm as sfm_cli
 from megaloc_sfm.colmap import localize, pose_eval, reconstruction
@@ -222,6 +223,7 @@ def test_localize_against_an_independent_reference(
     log = json.loads(localize.log_path(poses_path).read_text())
     assert log["summary"]["localized"] == 2 and log["summary"]["failed"] == []
     ref_model = reconstruction.read_model(reference / "sfm")
+    assert not set(reconstruction.registered_names(ref_model)) & set(QUERIES)
     for n in QUERIES:
         entry = log["queries"][n]
         assert entry["success"] and entry["inliers"] >= 50 and len(entry["retrieved"]) == 4
@@ -238,28 +240,62 @@ def test_localize_against_an_independent_reference(
     ).is_file()  # cached next to the reference
 
     # against the 10-image model, after aligning the two models with pycolmap
+    for n, (dt, dr) in _aligned_errors(ref_model, exhaustive10, pose_eval.read_poses(poses_path)):
+        print(f"{n}: centre error {dt:.2%} of the spread, rotation error {dr:.2f} deg")
+        assert dr < 2.0 and dt < 0.05, (n, dt, dr)
+
+
+def test_extend_an_independent_reference(
+    exhaustive10: Path, reference: Path, data_dir: Path, fill_rule_weights: Path, tmp_path: Path
+) -> None:
+    """megaloc-extend adds the queries to the 8-image model (their SIFT is in its database
+    already, unregistered), keeping its poses: their poses agree with the 10-image model's
+    (measured: 0.15% of the spread and 0.13 deg at most, where localizing gave 1.8%)."""
+    out = tmp_path / "extended"
+    argv = ["--reference", str(reference), "--images", str(data_dir / "sacre_coeur")]
+    argv += ["--outputs", str(out), "--num", "4", "--weights", str(fill_rule_weights)]
+    assert extend_cli.main([*argv, "--threads", PYCOLMAP_THREADS]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["new_registered"] == sorted(QUERIES) and s["registered"] == 10
+    assert s["reference_moved"]["max"] == 0.0  # the reference's poses are kept
+    rec = reconstruction.read_model(out / "sfm")
+    poses = {
+        im.name: (pose_eval.rotmat_to_quat(np.asarray(im.cam_from_world().rotation.matrix())),
+                  np.asarray(im.cam_from_world().translation))
+        for im in rec.images.values() if im.name in QUERIES
+    }  # fmt: skip
+    for n, (dt, dr) in _aligned_errors(rec, exhaustive10, poses):
+        print(f"{n}: centre error {dt:.2%} of the spread, rotation error {dr:.2f} deg")
+        assert dr < 1.0 and dt < 0.02, (n, dt, dr)
+
+
+def _aligned_errors(
+    model: pycolmap.Reconstruction, exhaustive10: Path, poses: dict[str, pose_eval.Pose]
+) -> list[tuple[str, tuple[float, float]]]:
+    """``(name, (centre error / spread, rotation error in deg))`` of ``poses`` (in
+    ``model``'s frame) against the 10-image model's, the two models aligned by pycolmap
+    (the spread: of the cameras of ``model`` but the queries)."""
     full = reconstruction.read_model(exhaustive10 / "sfm")
-    ref_names = reconstruction.registered_names(ref_model)
-    assert not set(ref_names) & set(QUERIES)
+    names = [n for n in reconstruction.registered_names(model) if n not in QUERIES]
     full_centres = reconstruction.camera_centers(full)
-    spread = _spread(np.stack([full_centres[n] for n in ref_names]))
+    spread = _spread(np.stack([full_centres[n] for n in names]))
     # same ids for the same names (else pycolmap's alignment aborts the process)
     full_ids = {im.name: im.image_id for im in full.images.values()}
-    assert all(full_ids[im.name] == i for i, im in ref_model.images.items())
-    sim = pycolmap.align_reconstructions_via_reprojections(ref_model, full, 0.3, 8.0)
+    assert all(full_ids[im.name] == i for i, im in model.images.items())
+    sim = pycolmap.align_reconstructions_via_reprojections(model, full, 0.3, 8.0)
     how = "reprojections"
     if sim is None:  # too few images agree to 8 px: the camera centres alone
-        sim = pycolmap.align_reconstructions_via_proj_centers(ref_model, full, 0.05 * spread)
+        sim = pycolmap.align_reconstructions_via_proj_centers(model, full, 0.05 * spread)
         how = "camera centres"
     assert sim is not None
     print(f"models aligned through {how}")
     R, t = np.asarray(sim.rotation.matrix()), np.asarray(sim.translation)
     gt = _gt_poses(full)
-    for n, p in pose_eval.read_poses(poses_path).items():
+    out = []
+    for n, p in poses.items():
         dt, dr = pose_eval.pose_error(pose_eval.transform_pose(p, sim.scale, R, t), gt[n])
-        print(f"{n}: centre error {dt / spread:.2%} of the spread, rotation error {dr:.2f} deg")
-        assert dr < 2.0, (n, dr)
-        assert dt < 0.05 * spread, (n, dt, spread)
+        out.append((n, (dt / spread, dr)))
+    return out
 
 
 def _gt_poses(full: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:

@@ -1,4 +1,4 @@
-"""pycolmap stages: SIFT database, matching of listed pairs, mapping, localization.
+"""pycolmap stages: SIFT database, matching of listed pairs, mapping, localization, extension.
 
 Importing the package checks pycolmap's version first: the stages use pycolmap 4's API
 (``FeatureExtractionOptions``, ``GlobalPipelineOptions``, ``match_image_pairs``, ...), and an

@@ -154,10 +154,19 @@ def writable_file(path: Path, option: str) -> None:
 @contextlib.contextmanager
 def read_only_database(path: str | Path) -> Iterator[Any]:
     """An ``sqlite3`` connection to a COLMAP database that cannot write to it (pycolmap's
-    own would add its schema to any file it is given); closed after the block."""
+    own would add its schema to any file it is given); closed after the block.
+
+    COLMAP's databases are in WAL mode, where even a read-only connection leaves a
+    ``-wal`` and a ``-shm`` file beside the database; without a ``-wal`` file the
+    database file holds everything, so it is read as immutable, which writes nothing.
+    """
     import sqlite3
 
-    con = sqlite3.connect(Path(path).absolute().as_uri() + "?mode=ro", uri=True)
+    path = Path(path).absolute()
+    whole = not Path(f"{path}-wal").exists()
+    con = sqlite3.connect(
+        path.as_uri() + ("?mode=ro&immutable=1" if whole else "?mode=ro"), uri=True
+    )
     try:
         yield con
     finally:

@@ -15,7 +15,7 @@ from typing import Any
 from .retrieval_stages import megaloc_descriptors
 from .runner import Runner
 from .state import fingerprint
-from .weights_id import recorded_weights
+from .weights_id import recorded_weights, weights_identity
 
 logger = logging.getLogger(__name__)
 
@@ -64,6 +64,36 @@ def needs_model(
     return bool(pending(desc_path, images, names))
 
 
+def stage_weights(
+    run: Runner,
+    desc: Mapping[str, Any],
+    desc_path: Path,
+    images: Path,
+    names: Sequence[str],
+    img_key: list[Any],
+    replaced: bool,
+    weights: str | Path | None,
+    model: Any | None,
+) -> tuple[str | None, dict[str, Any] | None]:
+    """The SHA-256 of the weights the descriptors stage would use and the note to record.
+
+    When the stage would load a model whose weights are not known here, they are found
+    first (the hub download the stage would start), so that missing weights stop the run
+    (WeightsError, exit status 2) before anything is written.
+    """
+    ident, known = weights_identity(weights, model, run.state.note("weights"))
+    if (
+        model is None
+        and ident is None
+        and needs_model(run, desc, desc_path, images, names, img_key, replaced)
+    ):
+        from ..weights import resolve_weights
+
+        resolve_weights(weights)
+        ident, known = weights_identity(weights, None, run.state.note("weights"))
+    return ident, known
+
+
 def descriptors_stage(
     run: Runner,
     desc: Mapping[str, Any],
@@ -76,11 +106,15 @@ def descriptors_stage(
     *,
     weights: str | Path | None,
     model: Any | None,
+    seed: Path | None = None,
 ) -> None:
     """MegaLoc descriptors into ``desc_path``, skipped when settings, images and weights agree.
 
     ``ident``: the SHA-256 of the weights this run would use (None: unknown without
     a download; then the weights the file records are taken as still current).
+    ``seed``: a descriptor file (e.g. a reference model's) that a missing ``desc_path``
+    starts as a copy of, when it records the same weights, so that only the images it
+    lacks are described.
     """
     recorded = "" if replaced else recorded_weights(desc_path)
     settings_key = fingerprint({"d": _desc_settings(desc)})
@@ -101,6 +135,8 @@ def descriptors_stage(
         # same settings and weights: complete the file (new or changed images, or those an
         # interrupted run did not reach); otherwise, or a foreign file replaced: start anew
         fresh = replaced or other_weights or (before is not None and before != settings_key)
+        if seed is not None and not fresh and not desc_path.exists():
+            _seed_from(seed, desc_path, ident)
         info = megaloc_descriptors(
             desc, images, names, desc_path, weights=weights, model=model, overwrite=fresh, own=True
         )
@@ -113,3 +149,28 @@ def descriptors_stage(
         make_descriptors,
         final_key=lambda: key(recorded_weights(desc_path) or ident),
     )
+
+
+def _seed_from(seed: Path, desc_path: Path, ident: str | None) -> None:
+    """``desc_path`` as a copy of ``seed`` (written under a temporary name, then renamed),
+    when ``seed`` is a descriptor file of the weights ``ident`` (any, when unknown)."""
+    import shutil
+
+    if not seed.is_file():
+        return
+    theirs = recorded_weights(seed)
+    if ident and theirs != ident:
+        logger.info(
+            "%s was made with other weights (sha256 %s..., now %s...): describing every image",
+            seed,
+            (theirs or "unknown")[:12],
+            ident[:12],
+        )
+        return
+    tmp = desc_path.with_name(desc_path.name + ".copying")
+    try:
+        shutil.copyfile(seed, tmp)
+        tmp.replace(desc_path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    logger.info("%s: starting from the descriptors of %s", desc_path.name, seed)

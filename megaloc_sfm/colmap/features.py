@@ -90,21 +90,28 @@ def max_matches(matching: Mapping[str, Any]) -> int:
 
 
 def check_database_room(
-    conf: Mapping[str, Any], database: Path, num_images: int, num_pairs: int, matches: int
+    conf: Mapping[str, Any],
+    database: Path,
+    num_images: int,
+    num_pairs: int,
+    matches: int,
+    copied: int = 0,
 ) -> None:
     """Refuse (NoSpaceError, one line) a database that its folder's disk cannot hold.
 
     The files of ``database`` that exist count as free: the rebuild deletes them first.
+    ``copied``: the bytes of a database that is copied first and then added to.
     """
     opts = extraction_options(conf["max_image_size"], conf["num_threads"], conf["extraction"])
     cap = int(opts.sift.max_num_features)
-    need = database_bytes(
+    need = copied + database_bytes(
         num_images, num_pairs, features_bound(cap, conf["max_image_size"]), matches
     )
     old = [Path(f"{database}{suffix}") for suffix in ("", "-wal", "-shm")]
     freed = sum(p.stat().st_size for p in old if p.is_file())
     what = (
-        f"the COLMAP database {database.name} of {num_images} images' SIFT (up to {cap} "
+        f"the COLMAP database {database.name}{' copied, with' if copied else ' of'} "
+        f"{num_images}{' more' if copied else ''} images' SIFT (up to {cap} "
         f"features each) and the matches of {num_pairs} pairs (an upper estimate; "
         "--set check_disk_space=false runs anyway)"
     )

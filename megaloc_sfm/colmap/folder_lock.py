@@ -1,8 +1,8 @@
 """The lock of a megaloc-sfm outputs folder: one writer at a time, no writer while localizing.
 
 megaloc-sfm holds an exclusive ``flock`` on ``OUTPUTS/.megaloc-sfm.lock`` for its
-whole run; megaloc-localize holds a shared one on the folder of its reference
-while it reads it. The lock belongs to the process: a killed run's lock goes
+whole run; megaloc-localize and megaloc-extend hold a shared one on the folder of
+their reference while they read it. The lock belongs to the process: a killed run's lock goes
 with it, and the file that is left is only a name to lock (it is never removed,
 since removing it would let two runs lock two different files of that name).
 A forked child (a DataLoader worker) gives up its copy of the lock at once,
@@ -108,7 +108,11 @@ def hold_outputs(folder: Path) -> Iterator[Path]:
     if not _try_lock(f, shared=False):
         f.close()
         readers = _held_by_readers(path)
-        who = "a megaloc-localize is reading" if readers else "another megaloc-sfm is writing"
+        who = (
+            "a megaloc-localize (or megaloc-extend) is reading"
+            if readers
+            else "another megaloc-sfm is writing"
+        )
         raise FolderBusyError(
             f"{who} {folder} (lock {path}); wait for it to finish or choose another --outputs"
         )
@@ -127,7 +131,9 @@ def _lockable(folders: Iterable[Path]) -> list[Path]:
 
 
 @contextlib.contextmanager
-def reading_outputs(folders: Iterable[Path], option: str = "--reference") -> Iterator[None]:
+def reading_outputs(
+    folders: Iterable[Path], option: str = "--reference", command: str = "megaloc-localize"
+) -> Iterator[None]:
     """Hold a shared lock on each of ``folders`` that is a megaloc-sfm outputs folder.
 
     Folders without a lock file are left alone (nothing is written in them).
@@ -146,7 +152,7 @@ def reading_outputs(folders: Iterable[Path], option: str = "--reference") -> Ite
                 f.close()
                 raise FolderBusyError(
                     f"megaloc-sfm is writing {path.parent}, the folder of {option} (lock {path}); "
-                    "wait for it to finish, then run megaloc-localize again"
+                    f"wait for it to finish, then run {command} again"
                 )
             stack.enter_context(_holding(f))
         yield

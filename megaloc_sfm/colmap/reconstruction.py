@@ -30,17 +30,33 @@ class MappingError(UserError):
 
 
 def run_mapping(
-    conf: Mapping[str, Any], database: Path, image_dir: Path, work_dir: Path
+    conf: Mapping[str, Any],
+    database: Path,
+    image_dir: Path,
+    work_dir: Path,
+    input_path: Path | None = None,
+    fix_existing: bool = False,
 ) -> dict[int, pycolmap.Reconstruction]:
-    """Run the mapper on ``database``; pycolmap writes its models under ``work_dir``."""
+    """Run the mapper on ``database``; pycolmap writes its models under ``work_dir``.
+
+    ``input_path``: a model (of images in ``database``) that the incremental mapper
+    continues, registering the database's other images; ``fix_existing`` keeps the poses
+    of its images as they are.
+    """
     mapper = conf["mapper"]
     opts = mapper_options(mapper, conf["num_threads"], conf.get(mapper), conf["seed"])
+    if input_path is not None:
+        if not isinstance(opts, pycolmap.IncrementalPipelineOptions):
+            raise ValueError("only the incremental mapper continues a model (input_path)")
+        opts.fix_existing_frames = bool(fix_existing)
     if conf["seed"] >= 0:
         pycolmap.set_random_seed(int(conf["seed"]))
     work_dir.mkdir(parents=True, exist_ok=True)
     logger.info("%s mapping of %s", mapper, database)
     if isinstance(opts, pycolmap.IncrementalPipelineOptions):  # mapper == "incremental"
-        models = pycolmap.incremental_mapping(database, image_dir, work_dir, opts)
+        models = pycolmap.incremental_mapping(
+            database, image_dir, work_dir, opts, input_path=str(input_path or "")
+        )
     else:
         models = pycolmap.global_mapping(database, image_dir, work_dir, opts)
     return dict(models)

@@ -25,14 +25,13 @@ import pycolmap
 from ..config import ConfigError, merge_conf, save_yaml
 from . import features, matching, reconstruction
 from .checks import writable_folder
-from .descriptors_stage import descriptors_stage, needs_model
+from .descriptors_stage import descriptors_stage, stage_weights
 from .folder_lock import LOCK_NAME, hold_outputs
 from .retrieval_stages import file_pairs, megaloc_pairs
 from .runner import RUN_RECORD, ColmapLog, OutputExistsError, PycolmapStderr, Runner
 from .sfm_conf import RETRIEVALS, check_conf, default_conf, mapping_settings, pairs_name
 from .sfm_summary import DATABASE_NAME, PLOT_NAME, SFM_NAME, SUMMARY_NAME, finish
 from .state import STATE_NAME, file_signature, fingerprint
-from .weights_id import weights_identity
 
 __all__ = [
     "RETRIEVALS",
@@ -64,11 +63,13 @@ PAIR_KEYS = {
 _SPEED_ONLY = ("num_threads", "device")
 
 
-def _settings(conf: Mapping[str, Any]) -> dict[str, Any]:
+def stage_settings(conf: Mapping[str, Any]) -> dict[str, Any]:
+    """A stage's settings less those that change only its speed (threads, device)."""
     return {k: v for k, v in conf.items() if k not in _SPEED_ONLY}
 
 
-def _images_key(image_dir: Path, names: Sequence[str]) -> list[Any]:
+def images_key(image_dir: Path, names: Sequence[str]) -> list[Any]:
+    """What a stage that reads ``names`` is keyed on: each file's size, mtime and name."""
     return [[*file_signature(image_dir / n), n] for n in names]
 
 
@@ -239,7 +240,7 @@ def _check(
         "mapping": [outputs / SFM_NAME, outputs / WORK_NAME],
     }
     replaced = run.check_foreign(plan)
-    img_key = _images_key(images, names)
+    img_key = images_key(images, names)
     ident, known = (None, None)
     if conf["retrieval"] == "file":  # its names, before anything is written
         given = Path(conf["pairs_file"])
@@ -250,17 +251,10 @@ def _check(
             )
         file_pairs(given, names)
     if conf["retrieval"] == "megaloc":  # missing weights: exit status 2 before anything is written
-        ident, known = weights_identity(weights, model, run.state.note("weights"))
-        stale, desc = desc_path in replaced, conf["descriptors"]
-        if (
-            model is None
-            and ident is None
-            and needs_model(run, desc, desc_path, images, names, img_key, stale)
-        ):
-            from ..weights import resolve_weights
-
-            resolve_weights(weights)  # the hub download the stage would start, or WeightsError
-            ident, known = weights_identity(weights, None, run.state.note("weights"))
+        stale = desc_path in replaced
+        ident, known = stage_weights(
+            run, conf["descriptors"], desc_path, images, names, img_key, stale, weights, model
+        )
     return _Checked(run, replaced, img_key, ident, known)
 
 
@@ -322,7 +316,7 @@ def _stages(
 
     # 3. SIFT features into the database (a partial one of an interrupted run is redone),
     # refused first when the disk cannot hold it (pycolmap aborts when it fills)
-    feat_key = fingerprint({"f": _settings(conf["features"]), "img": checked.img_key})
+    feat_key = fingerprint({"f": stage_settings(conf["features"]), "img": checked.img_key})
 
     def make_features() -> dict[str, Any]:
         run.state.forget("matching")  # its matches go with the old database
@@ -336,7 +330,7 @@ def _stages(
 
     # 4. matching of exactly those pairs, with geometric verification; done only when every
     # listed pair is in the database (a redo clears what an interrupted run left)
-    match_key = fingerprint({"m": _settings(conf["matching"]), "f": feat_key}, [pairs_path])
+    match_key = fingerprint({"m": stage_settings(conf["matching"]), "f": feat_key}, [pairs_path])
 
     def make_matches() -> dict[str, Any]:
         with pycolmap.Database.open(database) as db:

@@ -64,11 +64,11 @@ def finish(
             f"top-down view: {summary['registered']} of {len(names)} images registered, "
             f"{summary['points']} points"
         )
-        summary["plot"] = _plot(rec, outputs / PLOT_NAME, title)
+        summary["plot"] = plot_model(rec, outputs / PLOT_NAME, title)
     else:
         summary.update({"registered": 0, "total": len(names)})
         (outputs / PLOT_NAME).unlink(missing_ok=True)  # it showed a model that is gone
-    _write_json(summary, outputs / SUMMARY_NAME)
+    write_json(summary, outputs / SUMMARY_NAME)
     if rec is None:
         raise reconstruction.MappingError(
             f"no model could be built from {len(names)} images ({match_info.get('verified')} "
@@ -130,7 +130,7 @@ def _long_side(database: Path) -> int | None:
     return int(row[0]) if row and row[0] is not None else None
 
 
-def _plot(rec: pycolmap.Reconstruction, path: Path, title: str | None = None) -> str | None:
+def plot_model(rec: pycolmap.Reconstruction, path: Path, title: str | None = None) -> str | None:
     """Draw the top-down plot at ``path``; on failure warn and leave no plot (not an old one)."""
     try:
         from ..viz import plot_reconstruction_topdown
@@ -143,7 +143,7 @@ def _plot(rec: pycolmap.Reconstruction, path: Path, title: str | None = None) ->
     return path.name
 
 
-def _write_json(data: Mapping[str, Any], path: Path) -> None:
+def write_json(data: Mapping[str, Any], path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2))
     tmp.replace(path)

@@ -1,0 +1,198 @@
+"""megaloc-extend against rebuilding: new frames added to a model of the bundled Lund walk.
+
+    python benchmarks/extend_speed.py [--weights PATH | --fill-rule] [--added 5] [--num 5]
+                                      [--sequential 3] [--max-image-size 1024] [--threads 2]
+                                      [--json FILE]
+
+Two cases, each with ``--added`` frames held out of a reference and then added:
+``inside`` (every 5th frame: photos between mapped ones) and ``end`` (the walk's last
+frames: the map grown past its edge). The reference is mapped from the other frames
+(megaloc-sfm, MegaLoc pairs with the ``--sequential`` temporal neighbours of each frame,
+the global mapper: walks defeat the incremental one); then the frames are added three
+ways, in one run:
+
+- ``megaloc-extend`` (the reference only read; its poses kept);
+- ``megaloc-sfm`` run again on a copy of the reference's folder with every frame (what
+  a megaloc-sfm user would do: the descriptors are reused, SIFT, matching and mapping
+  are redone for all);
+- ``megaloc-sfm`` from scratch on every frame.
+
+Printed: seconds of each stage, the frames registered, and how far the added frames lie
+from where the from-scratch model puts them (camera centres, after the least-squares
+similarity transform between the two models' other frames, as a share of their spread).
+``--fill-rule`` uses the deterministic test weights (only the timings and the pipeline
+are meaningful then).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+IMAGES = ROOT / "data" / "lund" / "images"
+STAGES = ["descriptors", "pairs", "features", "matching", "mapping"]
+
+
+def timed(main: Any, argv: list[str], summary: Path) -> dict[str, Any]:
+    tic = time.perf_counter()
+    rc = main(argv)
+    wall = time.perf_counter() - tic
+    return {"rc": rc, "wall": round(wall, 2), **json.loads(summary.read_text())}
+
+
+def centres(model: Path) -> dict[str, np.ndarray]:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model))
+    return {im.name: im.projection_center() for im in rec.images.values() if im.has_pose}
+
+
+def added_error(model: Path, scratch: Path, added: list[str]) -> dict[str, float] | None:
+    """How far the frames of ``model`` lie from ``scratch``'s, the two aligned (least-squares
+    similarity) on the frames other than ``added``: the largest distance of an added frame
+    (``added``) and of another frame (``others``: how far the two models differ anyway),
+    as shares of the other frames' spread."""
+    import pycolmap
+
+    a, b = centres(model), centres(scratch)
+    shared = [n for n in a if n in b and n not in added]
+    got = [n for n in added if n in a and n in b]
+    if len(shared) < 3 or not got:
+        return None
+    src, tgt = np.stack([a[n] for n in shared]), np.stack([b[n] for n in shared])
+    sim = pycolmap.estimate_sim3d(src, tgt)
+    m = np.asarray(sim.matrix())
+    spread = float(np.sqrt(((tgt - tgt.mean(0)) ** 2).sum(1).mean()))
+
+    def worst(frames: list[str]) -> float:
+        moved = [np.linalg.norm(m[:, :3] @ a[n] + m[:, 3] - b[n]) for n in frames]
+        return round(float(max(moved)) / spread, 5)
+
+    return {"added": worst(got), "others": worst(shared)}
+
+
+def run_case(
+    held: list[str], names: list[str], tmp: Path, common: list[str], wargs: list[str], size: int
+) -> dict[str, Any]:
+    """The reference without ``held``, then ``held`` added three ways (see the docstring)."""
+    from megaloc_sfm.cli import extend as extend_cli
+    from megaloc_sfm.cli import sfm as sfm_cli
+
+    tmp.mkdir()
+    first = tmp / "first.txt"
+    first.write_text("".join(f"{n}\n" for n in names if n not in held))
+    ref, again, scratch, ext = (tmp / n for n in ("ref", "again", "scratch", "ext"))
+    sfm = ["--images", str(IMAGES), "--mapper", "global", *common, *wargs]
+    sfm += ["--max-image-size", str(size)]
+    res = {}
+    res["reference"] = timed(
+        sfm_cli.main,
+        [*sfm, "--outputs", str(ref), "--image-list", str(first)],
+        ref / "summary.json",
+    )
+    shutil.copytree(ref, again)
+    argv = ["--reference", str(ref), "--images", str(IMAGES), "--outputs", str(ext)]
+    res["megaloc-extend"] = timed(extend_cli.main, [*argv, *common, *wargs], ext / "summary.json")
+    res["megaloc-sfm again"] = timed(
+        sfm_cli.main, [*sfm, "--outputs", str(again)], again / "summary.json"
+    )
+    res["megaloc-sfm from scratch"] = timed(
+        sfm_cli.main, [*sfm, "--outputs", str(scratch)], scratch / "summary.json"
+    )
+    for key, out in (("megaloc-extend", ext), ("megaloc-sfm again", again)):
+        res[key]["added_error"] = added_error(out / "sfm", scratch / "sfm", held)
+        res[key]["added_registered"] = len(set(held) & set(centres(out / "sfm")))
+    return res
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--weights", default=None)
+    p.add_argument("--fill-rule", action="store_true", help="use the fill-rule test weights")
+    p.add_argument("--added", type=int, default=5, help="frames held out, then added")
+    p.add_argument("--num", type=int, default=5)
+    p.add_argument("--sequential", type=int, default=3, help="temporal neighbours, as pairs too")
+    p.add_argument("--max-image-size", type=int, default=1024)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", type=Path, default=None, help="write the figures there")
+    args = p.parse_args()
+    import pycolmap
+
+    names = sorted(q.name for q in IMAGES.glob("*.jpg"))
+    cases = {"inside": names[4::5][: args.added], "end": names[-args.added :]}
+    # the same pairs for every run (extend takes its SIFT settings from the reference)
+    common = ["--num", str(args.num), "--threads", str(args.threads)]
+    common += ["--set", f"pairs.sequential={args.sequential}"]
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        weights = args.weights
+        if args.fill_rule:
+            from megaloc_sfm.testing import write_fill_rule_checkpoint
+
+            weights = str(write_fill_rule_checkpoint(tmp / "fill.safetensors"))
+        wargs = ["--weights", weights] if weights else []
+        results = {
+            case: run_case(held, names, tmp / case, common, wargs, args.max_image_size)
+            for case, held in cases.items()
+        }
+    machine = platform.processor() or platform.machine()
+    print(
+        f"\nLund walk ({len(names)} frames), {args.added} held out and added; {machine}, "
+        f"{args.threads} threads, SIFT at {args.max_image_size} px, pycolmap "
+        f"{pycolmap.__version__}, weights: {'fill-rule' if args.fill_rule else weights or 'hub'}"
+    )
+    for case, res in results.items():
+        print(f"\n{case}: {', '.join(cases[case])}")
+        print(
+            f"{'run':<26}{'registered':>11}{'added':>7}"
+            + "".join(f"{s:>13}" for s in STAGES)
+            + f"{'total s':>9}{'added err':>11}{'others err':>12}"
+        )
+        for name, r in res.items():
+            secs, err = r["seconds"], r.get("added_error") or {}
+            print(
+                f"{name:<26}{r['registered']:>8}/{r['images']:<3}{r.get('added_registered', ''):>7}"
+                + "".join(f"{secs.get(s, 0.0):>13.2f}" for s in STAGES)
+                + f"{r['wall']:>9.1f}"
+                + "".join(
+                    f"{f'{err[k]:.2%}' if k in err else '':>{w}}"
+                    for k, w in (("added", 11), ("others", 12))
+                )
+            )
+        e, a, s = (
+            res[k]["wall"]
+            for k in ("megaloc-extend", "megaloc-sfm again", "megaloc-sfm from scratch")
+        )
+        print(
+            f"megaloc-extend: {e / a:.2f}x the time of megaloc-sfm again, {e / s:.2f}x from scratch"
+        )
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        keep = ("rc", "wall", "registered", "images", "seconds", "added_error", "added_registered")
+        figures = {
+            case: {
+                "added": cases[case],
+                "runs": {k: {f: v for f, v in r.items() if f in keep} for k, r in res.items()},
+            }
+            for case, res in results.items()
+        }
+        meta = {
+            "machine": machine,
+            "pycolmap": pycolmap.__version__,
+            "args": {k: str(v) for k, v in vars(args).items()},
+        }
+        args.json.write_text(json.dumps({**meta, "cases": figures}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
