@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import sqlite3
 from pathlib import Path
 
@@ -180,7 +181,7 @@ def test_the_reference_poses_are_kept(extended) -> None:
 def test_refined_reference_poses_stay_in_the_reference_frame(
     tmp_path: Path, data_dir: Path, reference, fill_rule_weights: Path
 ) -> None:
-    """Bundle adjustment moves the whole model (by 12% of the scene here): it is taken back."""
+    """Bundle adjustment moves the whole model: it is taken back to the reference's frame."""
     ref, _ = reference
     out = tmp_path / "refined"
     assert run_extend(data_dir, ref, out, fill_rule_weights, "--refine-existing") == 0
@@ -240,6 +241,28 @@ def test_refusals_before_anything_is_written(
         conf={"features": {"max_image_size": 800}},
     )
     refused("unknown option 'pairs.bogus'", conf={"pairs": {"bogus": 1}})
+    refused("unknown option 'foo'", conf={"foo": 1})
+    refused("or lies in it", outputs=ref / "extended")
+    assert not (ref / "extended").exists()
+    # a megaloc-sfm folder as --outputs: not replaced without --overwrite
+    theirs = tmp_path / "theirs"
+    shutil.copytree(ref, theirs)
+    before = snapshot(theirs)
+    refused("holds a megaloc-sfm run", outputs=theirs)
+    assert snapshot(theirs) == before
+    empty = tmp_path / "empty"
+    shutil.copytree(ref, empty)
+    (empty / "config.yaml").write_text("")
+    refused("holds no settings", reference=empty)
+    # a database whose ids are not the model's (two names swapped)
+    other = tmp_path / "swapped"
+    shutil.copytree(ref, other)
+    with sqlite3.connect(other / "database.db") as con:
+        rows = con.execute("SELECT image_id, name FROM images ORDER BY image_id").fetchall()
+        (a, name_a), (b, name_b) = rows[0], rows[-1]
+        for i, name in ((a, "swap.tmp"), (b, name_a), (a, name_b)):
+            con.execute("UPDATE images SET name = ? WHERE image_id = ?", (name, i))
+    refused("lacks or numbers otherwise", reference=other)
     refused("option 'num_pairs' must be an integer >= 1", conf={"num_pairs": 0})
 
 
@@ -283,10 +306,20 @@ def test_new_photos_share_the_one_camera_of_a_single_camera_reference(
     assert len(pairs) <= len(neighbours) + 2 * 2
     rec = reconstruction.read_model(out / "sfm")
     assert rec.num_reg_images() == 8 and rec.num_cameras() == 1
-    with sqlite3.connect(out / "database.db") as con:
+    with read_only_database(out / "database.db") as con:
         assert con.execute("SELECT COUNT(*) FROM cameras").fetchone()[0] == 1
     s = json.loads((out / "summary.json").read_text())
     assert s["new_registered"] == added
+
+    # a new photo of another size gets a camera of its own; the others still share
+    from PIL import Image
+
+    with Image.open(images / "05.jpg") as im:
+        im.resize((im.width // 2, im.height // 2)).save(images / "05.jpg", quality=95)
+    assert extend_cli.main([*argv, "--threads", PYCOLMAP_THREADS]) in (0, 1)
+    with read_only_database(out / "database.db") as con:
+        cams = dict(con.execute("SELECT name, camera_id FROM images").fetchall())
+    assert len(set(cams.values())) == 2 and cams["08.jpg"] == cams["07.jpg"] != cams["05.jpg"]
 
 
 def test_copy_database_reads_the_reference_only(tmp_path: Path, synthetic_reference: Path) -> None:
@@ -360,3 +393,31 @@ def test_the_reference_image_names_option_is_not_inherited(reference) -> None:
     assert conf["mapping"]["incremental"] == {"min_model_size": 3}
     given = {"mapping": {"incremental": {"image_names": ["b.jpg"]}}}
     assert extend_conf(ref, given)["mapping"]["incremental"]["image_names"] == ["b.jpg"]
+
+
+def test_a_rerun_with_fewer_pairs_keeps_no_matches_of_the_others(
+    tmp_path: Path, extended, data_dir: Path, fill_rule_weights: Path
+) -> None:
+    """The folder moved (stages are keyed on files, not paths) and run again with --num 2."""
+    ref, out, _ = extended
+    moved = tmp_path / "moved"
+    shutil.copytree(out, moved)
+    assert run_extend(data_dir, ref, moved, fill_rule_weights, "--num", "2") == 0
+    s = json.loads((moved / "summary.json").read_text())
+    assert s["skipped"] == ["descriptors", "features"] and s["pairs"]["listed"] <= 4
+    _, ref_pairs = read_database(ref / "database.db")
+    names, now_pairs = read_database(moved / "database.db")
+    ids = {i: n for n, (i, _) in names.items()}
+    listed = {frozenset(p) for p in read_pairs(moved / "pairs-extend.txt")}
+    assert {frozenset((ids[a], ids[b])) for a, b in now_pairs - ref_pairs} <= listed
+    assert ref_pairs <= now_pairs
+
+
+def test_an_extension_folder_is_not_rebuilt_by_megaloc_sfm(
+    extended, data_dir: Path, capsys
+) -> None:
+    _, out, _ = extended
+    before = snapshot(out)
+    rc = sfm_cli.main(["--images", str(data_dir / "sacre_coeur"), "--outputs", str(out)])
+    assert rc == 1 and "holds a megaloc-extend run" in capsys.readouterr().err
+    assert snapshot(out) == before

@@ -216,10 +216,15 @@ def test_localize_against_an_independent_reference(
     """The realistic case: an 8-image model built without the queries."""
     poses_path = tmp_path / "loc" / "poses.txt"
     qdir = _query_dir(tmp_path, data_dir)
+    db = reference / "database.db"
+    before = (db.read_bytes(), db.stat().st_mtime_ns)
     rc = _localize(
         reference / "sfm", data_dir, fill_rule_weights, poses_path, "--queries", str(qdir)
     )
     assert rc == 0
+    # the reference database is only read (pycolmap's Database.open wrote to it)
+    assert (db.read_bytes(), db.stat().st_mtime_ns) == before
+    assert not [p.name for p in reference.glob("database.db-*")]
     log = json.loads(localize.log_path(poses_path).read_text())
     assert log["summary"]["localized"] == 2 and log["summary"]["failed"] == []
     ref_model = reconstruction.read_model(reference / "sfm")

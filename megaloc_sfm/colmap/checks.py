@@ -151,10 +151,9 @@ def writable_file(path: Path, option: str) -> None:
         raise UserError(f"{option} {path}: {found} is a file, not a folder")
 
 
-@contextlib.contextmanager
-def read_only_database(path: str | Path) -> Iterator[Any]:
+def connect_read_only(path: str | Path) -> Any:
     """An ``sqlite3`` connection to a COLMAP database that cannot write to it (pycolmap's
-    own would add its schema to any file it is given); closed after the block.
+    own would add its schema to any file it is given, and changes its mtime).
 
     COLMAP's databases are in WAL mode, where even a read-only connection leaves a
     ``-wal`` and a ``-shm`` file beside the database; without a ``-wal`` file the
@@ -164,9 +163,15 @@ def read_only_database(path: str | Path) -> Iterator[Any]:
 
     path = Path(path).absolute()
     whole = not Path(f"{path}-wal").exists()
-    con = sqlite3.connect(
+    return sqlite3.connect(
         path.as_uri() + ("?mode=ro&immutable=1" if whole else "?mode=ro"), uri=True
     )
+
+
+@contextlib.contextmanager
+def read_only_database(path: str | Path) -> Iterator[Any]:
+    """:func:`connect_read_only`, closed after the block."""
+    con = connect_read_only(path)
     try:
         yield con
     finally:

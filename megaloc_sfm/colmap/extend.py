@@ -22,10 +22,8 @@ and another megaloc-extend take it as their reference.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import shutil
-import sqlite3
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,32 +31,36 @@ from typing import Any
 
 from ..config import merge_conf, save_yaml
 from . import features, matching, reconstruction
-from .checks import read_only_database, writable_folder
+from .checks import writable_folder
 from .descriptors_stage import descriptors_stage, stage_weights
+from .extend_database import copy_database, keep_reference_matches
 from .extend_reference import (
     CONFIG_NAME,
     ExtendError,
     Reference,
     align_to_reference,
+    check_folder_cameras,
     check_images_present,
     extend_conf,
+    inside,
     read_reference,
-    reference_shift,
-    same_folder,
     shared_camera,
+    signature,
 )
+from .extend_summary import finish
 from .folder_lock import hold_outputs, reading_outputs
-from .runner import RUN_RECORD, ColmapLog, PycolmapStderr, Runner, logs_built_with
+from .runner import RUN_RECORD, ColmapLog, PycolmapStderr, Runner
 from .sfm import DESCRIPTORS_NAME, RUN_FILES, WORK_NAME, images_key, scan_images, stage_settings
 from .sfm_conf import mapping_settings
-from .sfm_summary import DATABASE_NAME, PLOT_NAME, SFM_NAME, SUMMARY_NAME, plot_model, write_json
-from .state import file_signature, fingerprint
+from .sfm_summary import DATABASE_NAME, SFM_NAME
+from .state import STATE_NAME, WRITER, file_signature, fingerprint
 
-__all__ = ["PAIRS_NAME", "ExtendError", "main"]
+__all__ = ["PAIRS_NAME", "ExtendError", "copy_database", "main"]
 
 logger = logging.getLogger(__name__)
 
 PAIRS_NAME = "pairs-extend.txt"
+COMMAND = "megaloc-extend"  # the WRITER note of the folders it writes
 
 
 @dataclass
@@ -71,7 +73,7 @@ class _Plan:
     names: list[str]  # every image: the reference's and the new ones, sorted
     run: Runner
     replaced: list[Path]  # files no run recorded, that --overwrite replaces
-    camera: int | None  # the reference's camera the new photos share (camera mode single)
+    camera: tuple[int, list[str]] | None  # camera mode single: the camera, who shares it
     ident: str | None  # SHA-256 of the weights (None: unknown)
     known: dict[str, Any] | None  # the weights' hash note to record
 
@@ -113,16 +115,22 @@ def main(
     """
     with PycolmapStderr(verbose):
         outputs, images = Path(outputs), Path(images)
-        plan = _check(conf, Path(reference), images, outputs, image_list, weights, model, overwrite)
-        outputs.mkdir(parents=True, exist_ok=True)
-        with hold_outputs(outputs), reading_outputs([plan.ref.folder], command="megaloc-extend"):
-            if plan.run.state.changed():  # a run that just ended wrote the folder
-                logger.info("%s changed while this run checked it: checking again", outputs)
-                plan = _check(
-                    conf, Path(reference), images, outputs, image_list, weights, model, overwrite
-                )
-            with ColmapLog(outputs, verbose) as log:
-                return _stages(plan, images, outputs, refine_existing, weights, model, log)
+
+        def check() -> _Plan:
+            return _check(
+                conf, Path(reference), images, outputs, image_list, weights, model, overwrite
+            )
+
+        plan = check()
+        with reading_outputs([plan.ref.folder], command="megaloc-extend"):
+            outputs.mkdir(parents=True, exist_ok=True)
+            with hold_outputs(outputs, writer="megaloc-extend"):
+                # a run that ended while this one checked may have written either folder
+                if plan.run.state.changed() or plan.ref.signature != signature(plan.ref.folder):
+                    logger.info("%s or the reference changed meanwhile: checking again", outputs)
+                    plan = check()
+                with ColmapLog(outputs, verbose) as log:
+                    return _stages(plan, images, outputs, refine_existing, weights, model, log)
 
 
 def _check(
@@ -137,10 +145,10 @@ def _check(
 ) -> _Plan:
     """The reference, the images, the settings, the outputs and the weights, checked."""
     ref = read_reference(reference)
-    if same_folder(ref.folder, outputs) or same_folder(ref.model, outputs):
+    if inside(outputs, ref.folder):
         raise ExtendError(
-            f"--outputs {outputs} is the reference's folder; the reference is never changed: "
-            "give a new folder for the extended model"
+            f"--outputs {outputs} is the reference's folder or lies in it; the reference is "
+            "never changed: give a folder outside it for the extended model"
         )
     conf = extend_conf(ref, overrides)
     writable_folder(outputs, "--outputs")
@@ -156,8 +164,15 @@ def _check(
         )
     check_images_present(ref, images)
     features.check_decodable(images, new)
+    check_folder_cameras(ref, images, new)
     names = sorted(set(ref.names) | set(new))
     run = Runner(outputs, overwrite)
+    if run.state.data and run.state.note(WRITER).get("command") != COMMAND and not overwrite:
+        raise ExtendError(
+            f"--outputs {outputs} holds a megaloc-sfm run (its {STATE_NAME}); megaloc-extend "
+            "writes a folder of its own: choose another --outputs, or pass --overwrite to "
+            "replace that run"
+        )
     replaced = run.check_foreign(
         {
             RUN_RECORD: [outputs / n for n in RUN_FILES],
@@ -183,21 +198,6 @@ def _check(
     return _Plan(ref, conf, new, names, run, replaced, camera, ident, noted)
 
 
-def copy_database(source: Path, target: Path) -> None:
-    """``target`` made a copy of the COLMAP database ``source`` (read-only there), through
-    SQLite's backup (whole, even while its journal holds pages) and a temporary name."""
-    for suffix in ("", "-wal", "-shm"):
-        Path(f"{target}{suffix}").unlink(missing_ok=True)
-    tmp = target.with_name(target.name + ".copying")
-    tmp.unlink(missing_ok=True)
-    try:
-        with read_only_database(source) as con, contextlib.closing(sqlite3.connect(tmp)) as out:
-            con.backup(out)
-        tmp.replace(target)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _stages(
     plan: _Plan,
     images: Path,
@@ -213,6 +213,7 @@ def _stages(
     database, sfm_dir, work = outputs / DATABASE_NAME, outputs / SFM_NAME, outputs / WORK_NAME
     run.state.clear_leftovers()
     run.state.start(RUN_RECORD, [outputs / n for n in RUN_FILES])
+    run.state.set_note(WRITER, {"command": COMMAND})
     if plan.known:
         run.state.set_note("weights", plan.known)
     save_yaml(conf, outputs / CONFIG_NAME)
@@ -264,7 +265,7 @@ def _stages(
             "f": stage_settings(conf["features"]),
             "img": images_key(images, new),
             "ref": file_signature(ref.database),
-            "camera": plan.camera,
+            "camera": list(plan.camera) if plan.camera else None,
         }
     )
 
@@ -281,9 +282,18 @@ def _stages(
             )
         copy_database(ref.database, database)
         fconf = conf["features"]
-        if plan.camera is not None:  # one camera for all, as the reference's mode says
-            fconf = {**fconf, "reader": {**fconf["reader"], "existing_camera_id": plan.camera}}
-        features.extract_database(fconf, images, database, new)
+        if plan.camera is None:
+            features.extract_database(fconf, images, database, new)
+        else:  # camera mode single: the reference's camera for the photos of its size
+            camera, same = plan.camera
+            reader = {**fconf["reader"], "existing_camera_id": camera}
+            if same:
+                features.extract_database({**fconf, "reader": reader}, images, database, same)
+            odd = [n for n in new if n not in set(same)]
+            if odd:
+                features.extract_database(
+                    {**fconf, "camera_mode": "per_image"}, images, database, odd
+                )
         return {"images": len(names), "new": len(new)}
 
     run.stage("features", feat_key, [database], log.wrap(make_features))
@@ -292,6 +302,7 @@ def _stages(
     match_key = fingerprint({"m": stage_settings(conf["matching"]), "f": feat_key}, [pairs_path])
 
     def make_matches() -> dict[str, Any]:
+        keep_reference_matches(ref.database, database)  # earlier settings' matches go
         return matching.match_database(conf["matching"], database, pairs_path)
 
     match_info = run.stage("matching", match_key, [database], log.wrap(make_matches), owns=[])
@@ -321,82 +332,6 @@ def _stages(
         return {"models": counts, "aligned": aligned}
 
     map_info = run.stage("mapping", map_key, [sfm_dir], log.wrap(make_models), owns=[sfm_dir, work])
-    return _finish(plan, outputs, refine_existing, pair_info, match_info, map_info)
-
-
-def _finish(
-    plan: _Plan,
-    outputs: Path,
-    refine_existing: bool,
-    pair_info: Mapping[str, Any],
-    match_info: Mapping[str, Any],
-    map_info: Mapping[str, Any],
-) -> Path:
-    """``summary.json`` and the top-down plot; MappingError when no new photo registered."""
-    ref, new, names, run = plan.ref, plan.new, plan.names, plan.run
-    sfm_dir = outputs / SFM_NAME
-    summary: dict[str, Any] = {
-        "reference": str(ref.folder),
-        "images": len(names),
-        "reference_images": len(ref.registered),
-        "new_images": len(new),
-        "refine_existing": bool(refine_existing),
-        "aligned_to_reference": map_info.get("aligned"),
-        "models": map_info.get("models", []),
-        "pairs": {
-            "listed": pair_info.get("pairs"),
-            "matched": match_info.get("matched"),
-            "verified": match_info.get("verified"),
-        },
-        "seconds": run.seconds,
-        "seconds_when_built": run.built,
-        "skipped": run.skipped,
-        **logs_built_with(run),
-    }
-    rec = reconstruction.read_model(sfm_dir) if summary["models"] else None
-    got: set[str] = set()
-    if rec is not None:
-        summary.update(reconstruction.model_stats(rec, len(names)))
-        got = set(reconstruction.registered_names(rec))
-        summary["registered_of_total"] = f"{summary['registered']}/{len(names)}"
-        summary["reference_moved"] = reference_shift(ref, rec)
-        title = (
-            f"top-down view: {summary['registered']} of {len(names)} images registered "
-            f"({len(got & set(new))} of {len(new)} new), {summary['points']} points"
-        )
-        summary["plot"] = plot_model(rec, outputs / PLOT_NAME, title)
-    else:
-        (outputs / PLOT_NAME).unlink(missing_ok=True)
-    summary["new_registered"] = sorted(got & set(new))
-    summary["new_unregistered"] = sorted(set(new) - got)
-    summary["reference_unregistered"] = sorted(set(ref.registered) - got) if rec else []
-    write_json(summary, outputs / SUMMARY_NAME)
-    if not summary["new_registered"]:
-        raise reconstruction.MappingError(
-            f"none of the {len(new)} new photo(s) registered in the model of {ref.folder} "
-            f"({match_info.get('verified')} of {pair_info.get('pairs')} pairs verified); "
-            f"outputs kept in {outputs}. Try {_advice(plan.conf)}"
-        )
-    if summary["new_unregistered"]:
-        logger.warning(
-            "%d of %d new photo(s) did not register: %s",
-            len(summary["new_unregistered"]),
-            len(new),
-            ", ".join(summary["new_unregistered"][:5]),
-        )
-    return sfm_dir
-
-
-def _advice(conf: Mapping[str, Any]) -> str:
-    """What may register more of the added photos, for the settings ``conf``."""
-    tips = (
-        []
-        if int((conf["pairs"] or {}).get("sequential") or 0)
-        else ["--sequential W (walks, video)"]
+    return finish(
+        ref, conf, run, new, names, outputs, refine_existing, (pair_info, match_info, map_info)
     )
-    tips.append(f"a larger --num (it is {conf['num_pairs']})")
-    tips.append(
-        "--set mapping.incremental.mapper.abs_pose_min_num_inliers=15 (pycolmap's is 30) when "
-        "they see few of the reference's points (photos past the edge of its map)"
-    )
-    return ", ".join(tips) + ", or megaloc-sfm on all the photos"

@@ -17,12 +17,13 @@ from typing import Any
 
 import pycolmap
 
-from ..config import ConfigError, load_yaml, merge_conf
+from ..config import ConfigError, deep_update, load_yaml, merge_conf
 from ..errors import UserError
 from .checks import read_only_database
 from .reconstruction import read_model, registered_names
 from .sfm_conf import check_conf, default_conf
 from .sfm_summary import DATABASE_NAME, SFM_NAME
+from .state import file_signature
 
 logger = logging.getLogger(__name__)
 
@@ -62,6 +63,7 @@ class Reference:
     registered: list[str]  # the images of its model
     centers: dict[str, Any]  # name -> camera centre [3] in the model
     rec: pycolmap.Reconstruction  # the model
+    signature: list[Any]  # of its database and model files, when read (see :func:`signature`)
 
 
 def reference_folder(path: Path) -> Path:
@@ -83,6 +85,7 @@ def read_reference(path: Path) -> Reference:
     Nothing is written there: its database is opened read-only.
     """
     folder = reference_folder(path)
+    seen = signature(folder)
     advice = "give the --outputs folder of the megaloc-sfm run that built the model"
     for name in (DATABASE_NAME, CONFIG_NAME):
         if not (folder / name).is_file():
@@ -95,36 +98,55 @@ def read_reference(path: Path) -> Reference:
     except UserError as err:
         raise ExtendError(f"--reference {folder}: {err}; {advice}") from None
     registered = registered_names(rec)
-    names = database_names(folder / DATABASE_NAME)
-    missing = sorted(set(registered) - set(names))
+    ids = database_ids(folder / DATABASE_NAME)
+    names = sorted(ids)
+    # the model's images are the database's, by name and id (pycolmap goes by the ids)
+    missing = sorted(im.name for im in rec.images.values() if ids.get(im.name) != im.image_id)
     if missing:
         raise ExtendError(
             f"the model {folder / SFM_NAME} has {len(missing)} image(s) that its database "
-            f"{folder / DATABASE_NAME} lacks ({', '.join(missing[:5])}): they were not built "
-            "together; run megaloc-sfm there again"
+            f"{folder / DATABASE_NAME} lacks or numbers otherwise ({', '.join(missing[:5])}): "
+            "they were not built together; run megaloc-sfm there again"
         )
     centers = {im.name: im.projection_center() for im in rec.images.values() if im.has_pose}
     conf = reference_conf(folder / CONFIG_NAME)
     return Reference(
-        folder, folder / SFM_NAME, folder / DATABASE_NAME, conf, names, registered, centers, rec
+        folder,
+        folder / SFM_NAME,
+        folder / DATABASE_NAME,
+        conf,
+        names,
+        registered,
+        centers,
+        rec,
+        seen,
     )
 
 
-def database_names(path: Path) -> list[str]:
-    """The names of the images in the COLMAP database ``path`` (read-only), sorted."""
+def signature(folder: Path) -> list[Any]:
+    """The size and mtime of a reference's database, settings and model files."""
+    files = [folder / DATABASE_NAME, folder / CONFIG_NAME, *sorted((folder / SFM_NAME).glob("*"))]
+    return [[f.name, *file_signature(f)] for f in files]
+
+
+def database_ids(path: Path) -> dict[str, int]:
+    """Image name -> id in the COLMAP database ``path`` (read-only)."""
     try:
         with read_only_database(path) as con:
-            names = [str(row[0]) for row in con.execute("SELECT name FROM images")]
+            rows = con.execute("SELECT name, image_id FROM images").fetchall()
             con.execute("SELECT image_id FROM keypoints LIMIT 1").fetchall()
     except sqlite3.Error as err:
         raise ExtendError(f"{path} is not a COLMAP database ({err})") from None
-    return sorted(names)
+    return {str(name): int(i) for name, i in rows}
 
 
 def reference_conf(path: Path) -> dict[str, Any]:
     """The reference run's settings (its ``config.yaml``), over megaloc-sfm's defaults."""
     try:
-        return _merged(default_conf, load_yaml(path))
+        data = load_yaml(path)
+        if not data:
+            raise ConfigError("it holds no settings (megaloc-sfm writes every one there)")
+        return _merged(default_conf, data)
     except (ConfigError, OSError) as err:
         raise ExtendError(f"cannot use the reference's settings {path}: {err}") from None
 
@@ -156,6 +178,7 @@ def extend_conf(ref: Reference, overrides: Mapping[str, Any] | None) -> dict[str
     used whatever the reference used.
     """
     overrides = dict(overrides or {})
+    _merged(default_conf, overrides, "(from --set)")  # unknown keys, named
     for key in _leaves(overrides):
         if not any(key == k or key.startswith(k + ".") for k in OPEN_KEYS):
             raise ConfigError(
@@ -167,7 +190,8 @@ def extend_conf(ref: Reference, overrides: Mapping[str, Any] | None) -> dict[str
     inc = base["mapping"].get("incremental")
     if isinstance(inc, dict) and inc.pop("image_names", None):  # the reference's own images
         logger.info("leaving out the reference's mapping.incremental.image_names")
-    conf = _merged(base, overrides, "(from --set)")
+    # merged key by key over the reference's: its open groups (pycolmap options) take more
+    conf = deep_update(base, overrides)
     if conf["mapping"]["mapper"] != "incremental":
         logger.info(
             "the reference was mapped by the %s mapper: the incremental mapper continues it",
@@ -175,39 +199,60 @@ def extend_conf(ref: Reference, overrides: Mapping[str, Any] | None) -> dict[str
         )
     conf["mapping"]["mapper"] = "incremental"
     conf["retrieval"], conf["pairs_file"] = "megaloc", None
-    check_conf(conf)
+    try:
+        check_conf(conf)
+    except ConfigError as err:
+        raise ConfigError(
+            f"{err} (the reference's {ref.folder / CONFIG_NAME}, or --num, --sequential, --set)"
+        ) from None
     return conf
 
 
-def shared_camera(ref: Reference, images: Path, new: Sequence[str]) -> int | None:
-    """The reference's one camera, for the new photos to share, when its camera mode is
-    ``single`` and they have its size (None otherwise: they get cameras of their own)."""
+def shared_camera(ref: Reference, images: Path, new: Sequence[str]) -> tuple[int, list[str]] | None:
+    """``(camera id, the new photos that share it)`` when the reference's camera mode is
+    ``single``: the camera most of its images have, for the new photos of its size (the
+    others get cameras of their own, one each, with a warning); None for the other modes."""
+    from collections import Counter
+
     from .features import image_size
 
-    if str(ref.conf["features"]["camera_mode"]).lower() != "single":
+    if str(ref.conf["features"]["camera_mode"]).lower() != "single" or not ref.rec.images:
         return None
-    with read_only_database(ref.database) as con:
-        rows = con.execute("SELECT camera_id, width, height FROM cameras").fetchall()
-    if len(rows) != 1:
-        return None
-    camera, width, height = (int(v) for v in rows[0])
-    odd = [n for n in new if image_size(images / n) != (width, height)]
+    camera = Counter(im.camera_id for im in ref.rec.images.values()).most_common(1)[0][0]
+    size = (ref.rec.cameras[camera].width, ref.rec.cameras[camera].height)
+    same = [n for n in new if image_size(images / n) == size]
+    odd = [n for n in new if n not in set(same)]
     if odd:
         logger.warning(
-            "%d new photo(s) are not %dx%d, the size of the reference's one camera (e.g. %s): "
-            "the new photos get a camera of their own",
+            "%d new photo(s) are not %dx%d, the size of the reference's camera (e.g. %s): they "
+            "get a camera each",
             len(odd),
-            width,
-            height,
+            *size,
             odd[0],
         )
-        return None
-    return camera
+    return int(camera), same
 
 
-def same_folder(a: Path, b: Path) -> bool:
-    """Whether two paths name one folder (through links, whichever exists)."""
-    return os.path.realpath(a) == os.path.realpath(b)
+def check_folder_cameras(ref: Reference, images: Path, new: Sequence[str]) -> None:
+    """Camera mode ``per_folder`` shares a camera per sub-folder: refuse new photos of
+    several sizes in one, before anything is written."""
+    from .features import FeatureError, check_shared_sizes
+
+    if str(ref.conf["features"]["camera_mode"]).lower() != "per_folder":
+        return
+    try:
+        check_shared_sizes(images, new, "per_folder")
+    except FeatureError as err:
+        raise ExtendError(
+            f"{str(err).split('; use --camera-mode')[0]}; the reference's camera mode "
+            "per_folder gives the new photos of each sub-folder one camera: put photos of "
+            "other sizes in sub-folders of their own"
+        ) from None
+
+
+def inside(path: Path, folder: Path) -> bool:
+    """Whether ``path`` is ``folder`` or lies in it (through links, whichever exists)."""
+    return Path(os.path.realpath(path)).is_relative_to(os.path.realpath(folder))
 
 
 def check_images_present(ref: Reference, images: Path) -> None:

@@ -92,8 +92,9 @@ def _holding(f: IO[bytes]) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def hold_outputs(folder: Path) -> Iterator[Path]:
-    """Hold the exclusive lock of the (existing) outputs ``folder`` for the block.
+def hold_outputs(folder: Path, writer: str = "megaloc-sfm") -> Iterator[Path]:
+    """Hold the exclusive lock of the (existing) outputs ``folder`` for the block
+    (``writer``: the command that writes such folders, as a refusal names the other one).
 
     Raises:
         FolderBusyError: another megaloc-sfm writes the folder, or a
@@ -111,7 +112,7 @@ def hold_outputs(folder: Path) -> Iterator[Path]:
         who = (
             "a megaloc-localize (or megaloc-extend) is reading"
             if readers
-            else "another megaloc-sfm is writing"
+            else f"another {writer} is writing"
         )
         raise FolderBusyError(
             f"{who} {folder} (lock {path}); wait for it to finish or choose another --outputs"

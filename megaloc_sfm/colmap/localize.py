@@ -20,7 +20,7 @@ from ..config import ConfigError, merge_conf
 from ..errors import UserError
 from ..progress import Progress
 from . import features
-from .checks import boolean, groups, integer, number, writable_file
+from .checks import boolean, connect_read_only, groups, integer, number, writable_file
 from .folder_lock import reading_outputs
 from .localize_descriptors import REF_DESCRIPTORS, describe_both
 from .localize_outputs import (
@@ -133,7 +133,7 @@ class ReferenceIndex:
 
     def __init__(self, rec: pycolmap.Reconstruction, database: Path) -> None:
         self.rec = rec
-        self.db = pycolmap.Database.open(database)
+        self.db = connect_read_only(database)  # pycolmap's Database.open writes to the file
         self.by_name = {im.name: im for im in rec.images.values() if im.has_pose}
         self._cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -142,10 +142,15 @@ class ReferenceIndex:
         if name in self._cache:
             return self._cache[name]
         image = self.by_name[name]
-        db_image = self.db.read_image_with_name(name)
-        if db_image is None:
+        row = self.db.execute(
+            "SELECT d.rows, d.cols, d.data FROM images AS i JOIN descriptors AS d "
+            "ON i.image_id = d.image_id WHERE i.name = ?",
+            (name,),
+        ).fetchone()
+        if row is None:
             raise LocalizationError(f"reference image {name} is not in the reference database")
-        desc = np.asarray(self.db.read_descriptors(db_image.image_id).data, np.uint8)
+        rows, cols, data = row
+        desc = np.frombuffer(data or b"", np.uint8).reshape(int(rows), int(cols) or 128)
         if len(desc) != image.num_points2D():
             raise LocalizationError(
                 f"reference image {name}: {len(desc)} keypoints in the database but "

@@ -27,6 +27,7 @@ logger = logging.getLogger(__name__)
 
 STATE_NAME = "stages.json"
 NOTES = "_notes"  # the stages.json entry of what is no stage
+WRITER = "writer"  # the note of the command that writes the folder (none: megaloc-sfm)
 
 
 def file_signature(path: Path) -> list[Any]:
