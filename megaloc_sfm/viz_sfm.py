@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -125,12 +126,15 @@ def plot_reconstruction_topdown(
     max_points: int = 200_000,
     size_inches: float = 8.0,
     dpi: int = 120,
+    highlight: Collection[str] = (),
+    highlight_label: str = "added photos",
 ) -> Path:
     """Write a top-down plot of ``reconstruction`` (a pycolmap.Reconstruction or its folder).
 
     Points are coloured by height (along the up axis, so walls and ground read
     apart even for white stone), camera centres as red dots with a
-    short stroke in the viewing direction; the axis limits keep 98 % of the
+    short stroke in the viewing direction (those of the images named in ``highlight``
+    in orange, with ``highlight_label`` in the legend); the axis limits keep 98 % of the
     points so that a few far outliers do not shrink the scene. The picture is
     ``size_inches * dpi`` pixels square.
     """
@@ -181,16 +185,22 @@ def plot_reconstruction_topdown(
                 seg = 0.04 * span * d2 / norm
                 for c, s in zip(c2, seg, strict=True):
                     ax.plot([c[0], c[0] + s[0]], [c[1], c[1] + s[1]], color="#b00000", lw=1.2)
-                ax.scatter(
-                    c2[:, 0],
-                    c2[:, 1],
-                    s=22,
-                    c="#e00000",
-                    edgecolors="black",
-                    linewidths=0.4,
-                    zorder=3,
-                    label="camera centres",
-                )
+                marked = np.array([n in set(highlight) for n in names], bool)
+                for mask, colour, label in (
+                    (~marked, "#e00000", "camera centres"),
+                    (marked, "#ff9f1c", highlight_label),
+                ):
+                    if mask.any():
+                        ax.scatter(
+                            c2[mask, 0],
+                            c2[mask, 1],
+                            s=22,
+                            c=colour,
+                            edgecolors="black",
+                            linewidths=0.4,
+                            zorder=3,
+                            label=label,
+                        )
                 ax.legend(loc="upper right", fontsize=8)
         ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("reconstruction units (main direction of the cameras)")

@@ -206,6 +206,16 @@ def test_plot_reconstruction_topdown(tmp_path: Path) -> None:
     assert img.shape == (600, 600, 3)
     red = (img[..., 0] > 200) & (img[..., 1] < 40) & (img[..., 2] < 40)
     assert red.sum() > 10 * rec.num_reg_images()  # every camera centre is drawn
+    # some cameras marked apart (megaloc-extend's added photos): orange, the others red
+    some = sorted(im.name for im in rec.images.values())[:2]
+    path = viz.plot_reconstruction_topdown(
+        rec, tmp_path / "hl.png", size_inches=6, dpi=100, highlight=some
+    )
+    marked = _png(path)
+    orange = (marked[..., 0] > 230) & (np.abs(marked[..., 1].astype(int) - 159) < 25)
+    orange &= marked[..., 2] < 80
+    red_now = (marked[..., 0] > 200) & (marked[..., 1] < 40) & (marked[..., 2] < 40)
+    assert orange.sum() > 10 * len(some) and red_now.sum() < red.sum()
     # the CLI reads a model folder
     from megaloc_sfm.cli.viz import main
 

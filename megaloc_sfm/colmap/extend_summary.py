@@ -57,9 +57,9 @@ def finish(
         summary["reference_moved"] = reference_shift(ref, rec)
         title = (
             f"top-down view: {summary['registered']} of {len(names)} images registered "
-            f"({len(got & set(new))} of {len(new)} new), {summary['points']} points"
+            f"({len(got & set(new))} of {len(new)} added), {summary['points']} points"
         )
-        summary["plot"] = plot_model(rec, outputs / PLOT_NAME, title)
+        summary["plot"] = plot_model(rec, outputs / PLOT_NAME, title, highlight=new)
     else:
         (outputs / PLOT_NAME).unlink(missing_ok=True)
     summary["new_registered"] = sorted(got & set(new))

@@ -130,12 +130,18 @@ def _long_side(database: Path) -> int | None:
     return int(row[0]) if row and row[0] is not None else None
 
 
-def plot_model(rec: pycolmap.Reconstruction, path: Path, title: str | None = None) -> str | None:
-    """Draw the top-down plot at ``path``; on failure warn and leave no plot (not an old one)."""
+def plot_model(
+    rec: pycolmap.Reconstruction,
+    path: Path,
+    title: str | None = None,
+    highlight: Sequence[str] = (),
+) -> str | None:
+    """Draw the top-down plot at ``path`` (the cameras of ``highlight`` marked apart); on
+    failure warn and leave no plot (not an old one)."""
     try:
         from ..viz import plot_reconstruction_topdown
 
-        plot_reconstruction_topdown(rec, path, title=title)
+        plot_reconstruction_topdown(rec, path, title=title, highlight=highlight)
     except Exception as err:  # a plot must never lose a finished model
         logger.warning("could not draw %s: %s", path, err)
         path.unlink(missing_ok=True)
