@@ -421,3 +421,53 @@ def test_an_extension_folder_is_not_rebuilt_by_megaloc_sfm(
     rc = sfm_cli.main(["--images", str(data_dir / "sacre_coeur"), "--outputs", str(out)])
     assert rc == 1 and "holds a megaloc-extend run" in capsys.readouterr().err
     assert snapshot(out) == before
+
+
+def test_matching_cut_short_keeps_what_it_matched_with_the_same_settings(
+    tmp_path: Path, extended, data_dir: Path, fill_rule_weights: Path, monkeypatch
+) -> None:
+    from megaloc_sfm.colmap.state import StageState
+
+    ref, out, _ = extended
+    moved = tmp_path / "cut"
+    shutil.copytree(out, moved)
+    StageState(moved).start("matching", [])  # as a run killed while matching leaves it
+    pruned = []
+    real = extend.keep_reference_matches
+    monkeypatch.setattr(extend, "keep_reference_matches", lambda *a: pruned.append(a) or real(*a))
+    assert run_extend(data_dir, ref, moved, fill_rule_weights) == 0
+    s = json.loads((moved / "summary.json").read_text())
+    assert "matching" not in s["skipped"] and pruned == []  # redone, nothing removed
+    fewer = "matching.matching.max_num_matches=5000"
+    assert run_extend(data_dir, ref, moved, fill_rule_weights, "--set", fewer) == 0
+    assert len(pruned) == 1  # other settings: the new pairs' matches removed first
+
+
+def test_the_first_versions_extension_folders_are_known(
+    tmp_path: Path, extended, data_dir: Path, fill_rule_weights: Path, capsys
+) -> None:
+    """Before the writer note, an extension folder is told by its pairs-extend.txt."""
+    ref, out, _ = extended
+    old = tmp_path / "old"
+    shutil.copytree(out, old)
+    state = json.loads((old / "stages.json").read_text())
+    del state["_notes"]["writer"]
+    (old / "stages.json").write_text(json.dumps(state))
+    assert run_extend(data_dir, ref, old, fill_rule_weights) == 0
+    assert json.loads((old / "summary.json").read_text())["skipped"] == STAGES
+    rc = sfm_cli.main(["--images", str(data_dir / "sacre_coeur"), "--outputs", str(old)])
+    assert rc == 1 and "holds a megaloc-extend run" in capsys.readouterr().err
+
+
+def test_overwrite_makes_a_megaloc_sfm_folder_an_extension(
+    tmp_path: Path, reference, data_dir: Path, fill_rule_weights: Path
+) -> None:
+    ref, _ = reference
+    theirs = tmp_path / "theirs"
+    shutil.copytree(ref, theirs)
+    assert run_extend(data_dir, ref, theirs, fill_rule_weights, "--overwrite") == 0
+    assert not (theirs / "pairs-megaloc.txt").exists() and (theirs / "pairs-extend.txt").is_file()
+    s = json.loads((theirs / "summary.json").read_text())
+    assert s["new_registered"] == sorted(NEW)
+    assert run_extend(data_dir, ref, theirs, fill_rule_weights) == 0  # its own now: skipped
+    assert json.loads((theirs / "summary.json").read_text())["skipped"] == STAGES

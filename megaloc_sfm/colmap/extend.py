@@ -61,6 +61,7 @@ logger = logging.getLogger(__name__)
 
 PAIRS_NAME = "pairs-extend.txt"
 COMMAND = "megaloc-extend"  # the WRITER note of the folders it writes
+MATCHING_NOTE = "matched_with"  # the key of the matching stage the new pairs were matched with
 
 
 @dataclass
@@ -167,11 +168,11 @@ def _check(
     check_folder_cameras(ref, images, new)
     names = sorted(set(ref.names) | set(new))
     run = Runner(outputs, overwrite)
-    if run.state.data and run.state.note(WRITER).get("command") != COMMAND and not overwrite:
+    if run.state.writer() not in (None, COMMAND) and not overwrite:
         raise ExtendError(
-            f"--outputs {outputs} holds a megaloc-sfm run (its {STATE_NAME}); megaloc-extend "
-            "writes a folder of its own: choose another --outputs, or pass --overwrite to "
-            "replace that run"
+            f"--outputs {outputs} holds a {run.state.writer()} run (its {STATE_NAME}); "
+            "megaloc-extend writes a folder of its own: choose another --outputs, or pass "
+            "--overwrite to replace that run"
         )
     replaced = run.check_foreign(
         {
@@ -213,6 +214,7 @@ def _stages(
     database, sfm_dir, work = outputs / DATABASE_NAME, outputs / SFM_NAME, outputs / WORK_NAME
     run.state.clear_leftovers()
     run.state.start(RUN_RECORD, [outputs / n for n in RUN_FILES])
+    run.state.drop_other_writer(COMMAND)  # --overwrite: a megaloc-sfm run's folder
     run.state.set_note(WRITER, {"command": COMMAND})
     if plan.known:
         run.state.set_note("weights", plan.known)
@@ -271,6 +273,7 @@ def _stages(
 
     def make_features() -> dict[str, Any]:
         run.state.forget("matching")  # its matches go with the old database
+        run.state.set_note(MATCHING_NOTE, {})
         if conf["check_disk_space"]:
             features.check_database_room(
                 conf["features"],
@@ -289,7 +292,7 @@ def _stages(
             reader = {**fconf["reader"], "existing_camera_id": camera}
             if same:
                 features.extract_database({**fconf, "reader": reader}, images, database, same)
-            odd = [n for n in new if n not in set(same)]
+            odd = [n for n in new if n not in set(same) and n not in set(ref.names)]
             if odd:
                 features.extract_database(
                     {**fconf, "camera_mode": "per_image"}, images, database, odd
@@ -298,11 +301,14 @@ def _stages(
 
     run.stage("features", feat_key, [database], log.wrap(make_features))
 
-    # 4. the new pairs matched; what an interrupted run matched is kept (pycolmap skips it)
+    # 4. the new pairs matched: what a run cut short with these settings matched is kept
+    # (pycolmap skips it), what runs with other settings or pairs matched is removed first
     match_key = fingerprint({"m": stage_settings(conf["matching"]), "f": feat_key}, [pairs_path])
 
     def make_matches() -> dict[str, Any]:
-        keep_reference_matches(ref.database, database)  # earlier settings' matches go
+        if run.state.note(MATCHING_NOTE).get("key") != match_key:
+            keep_reference_matches(ref.database, database)
+            run.state.set_note(MATCHING_NOTE, {"key": match_key})
         return matching.match_database(conf["matching"], database, pairs_path)
 
     match_info = run.stage("matching", match_key, [database], log.wrap(make_matches), owns=[])

@@ -178,14 +178,18 @@ def extend_conf(ref: Reference, overrides: Mapping[str, Any] | None) -> dict[str
     used whatever the reference used.
     """
     overrides = dict(overrides or {})
-    _merged(default_conf, overrides, "(from --set)")  # unknown keys, named
+    takes = f"megaloc-extend takes {', '.join(OPEN_KEYS)}"
     for key in _leaves(overrides):
-        if not any(key == k or key.startswith(k + ".") for k in OPEN_KEYS):
-            raise ConfigError(
-                f"option '{key}' is the reference's ({ref.folder / CONFIG_NAME}): the new "
-                "photos are described and their SIFT extracted as the reference's were, so "
-                f"that they match its own; megaloc-extend takes {', '.join(OPEN_KEYS)}"
-            )
+        if any(key == k or key.startswith(k + ".") for k in OPEN_KEYS):
+            continue
+        if key.split(".")[0] not in default_conf:
+            raise ConfigError(f"unknown option '{key}' (from --set); {takes}")
+        raise ConfigError(
+            f"option '{key}' is the reference's ({ref.folder / CONFIG_NAME}): the new photos "
+            f"are described and their SIFT extracted as the reference's were, so that they "
+            f"match its own; {takes}"
+        )
+    _merged(default_conf, overrides, "(from --set)")  # unknown keys in the groups, named
     base = _merged(ref.conf, {})
     inc = base["mapping"].get("incremental")
     if isinstance(inc, dict) and inc.pop("image_names", None):  # the reference's own images
@@ -211,7 +215,8 @@ def extend_conf(ref: Reference, overrides: Mapping[str, Any] | None) -> dict[str
 def shared_camera(ref: Reference, images: Path, new: Sequence[str]) -> tuple[int, list[str]] | None:
     """``(camera id, the new photos that share it)`` when the reference's camera mode is
     ``single``: the camera most of its images have, for the new photos of its size (the
-    others get cameras of their own, one each, with a warning); None for the other modes."""
+    others get cameras of their own, one each, with a warning; photos its database holds
+    already keep theirs); None for the other modes."""
     from collections import Counter
 
     from .features import image_size
@@ -220,8 +225,9 @@ def shared_camera(ref: Reference, images: Path, new: Sequence[str]) -> tuple[int
         return None
     camera = Counter(im.camera_id for im in ref.rec.images.values()).most_common(1)[0][0]
     size = (ref.rec.cameras[camera].width, ref.rec.cameras[camera].height)
-    same = [n for n in new if image_size(images / n) == size]
-    odd = [n for n in new if n not in set(same)]
+    fresh = [n for n in new if n not in set(ref.names)]  # the others have their camera
+    same = [n for n in fresh if image_size(images / n) == size]
+    odd = [n for n in fresh if n not in set(same)]
     if odd:
         logger.warning(
             "%d new photo(s) are not %dx%d, the size of the reference's camera (e.g. %s): they "

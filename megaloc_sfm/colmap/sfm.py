@@ -31,7 +31,7 @@ from .retrieval_stages import file_pairs, megaloc_pairs
 from .runner import RUN_RECORD, ColmapLog, OutputExistsError, PycolmapStderr, Runner
 from .sfm_conf import RETRIEVALS, check_conf, default_conf, mapping_settings, pairs_name
 from .sfm_summary import DATABASE_NAME, PLOT_NAME, SFM_NAME, SUMMARY_NAME, finish
-from .state import STATE_NAME, WRITER, file_signature, fingerprint
+from .state import STATE_NAME, file_signature, fingerprint
 
 __all__ = [
     "RETRIEVALS",
@@ -232,7 +232,7 @@ def _check(
     """Every stage's files and the weights, checked before anything is written."""
     desc_path = outputs / DESCRIPTORS_NAME
     run = Runner(outputs, overwrite)
-    writer = run.state.note(WRITER).get("command")
+    writer = run.state.writer()
     if writer not in (None, "megaloc-sfm") and not overwrite:
         raise OutputExistsError(
             f"--outputs {outputs} holds a {writer} run (its {STATE_NAME}), which megaloc-sfm "
@@ -283,8 +283,7 @@ def _stages(
     work = outputs / WORK_NAME
     run.state.clear_leftovers()
     run.state.start(RUN_RECORD, [outputs / n for n in RUN_FILES])
-    if run.state.note(WRITER):  # another command's folder, replaced (--overwrite)
-        run.state.set_note(WRITER, {"command": "megaloc-sfm"})
+    run.state.drop_other_writer("megaloc-sfm")  # --overwrite: another command's folder
     if checked.known:
         run.state.set_note("weights", checked.known)
     save_yaml(conf, outputs / CONFIG_NAME)

@@ -142,6 +142,28 @@ class StageState:
         """A value remembered between runs that is no stage (e.g. the weights' SHA-256)."""
         return dict(self.data.get(NOTES, {}).get(name) or {})
 
+    def writer(self) -> str | None:
+        """The command that wrote the folder: its WRITER note; a record without one is
+        megaloc-sfm's, but for a pairs stage that owns ``pairs-extend.txt`` (megaloc-extend's
+        first version, before the note); None for a folder no run recorded."""
+        if not self.data:
+            return None
+        noted = self.note(WRITER).get("command")
+        if noted:
+            return str(noted)
+        owned = self.data.get("pairs", {}).get("owns") or []
+        return "megaloc-extend" if "pairs-extend.txt" in owned else "megaloc-sfm"
+
+    def drop_other_writer(self, writer: str) -> None:
+        """Make the folder ``writer``'s: the pairs files another command's pairs stage wrote
+        are removed with its record (the other stages' files are replaced by the run)."""
+        if self.writer() in (None, writer):
+            return
+        for name in self.data.get("pairs", {}).get("owns") or []:
+            (self.path.parent / name).unlink(missing_ok=True)
+        self.forget("pairs")
+        self.set_note(WRITER, {"command": writer})
+
     def set_note(self, name: str, value: Mapping[str, Any]) -> None:
         notes = self.data.setdefault(NOTES, {})
         if notes.get(name) != dict(value):
