@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
 import os
 import shutil
 import socket
@@ -289,3 +291,78 @@ def cli_logging(monkeypatch: pytest.MonkeyPatch, stream: io.StringIO) -> None:
     monkeypatch.setattr(logging.root, "level", logging.root.level)
     monkeypatch.setenv("HF_HUB_VERBOSITY", "error")
     common.setup_logging()
+
+
+# megaloc-extend (tests/test_extend*.py): an 8-photo Sacre Coeur reference, the 2 others added
+EXTEND_NEW = ("02928139_3448003521.jpg", "10265353_3838484249.jpg")
+EXTEND_STAGES = ["descriptors", "pairs", "features", "matching", "mapping"]
+EXTEND_SETTINGS = ["--max-image-size", "1600", "--threads", PYCOLMAP_THREADS]
+
+
+def snapshot(folder: Path) -> dict[str, str]:
+    """Every file under ``folder`` (the lock aside) -> SHA-1 of its bytes and its mtime."""
+    return {
+        str(p.relative_to(folder)): hashlib.sha1(p.read_bytes()).hexdigest()
+        + str(p.stat().st_mtime_ns)
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".megaloc-sfm.lock"
+    }
+
+
+@pytest.fixture(scope="session")
+def extend_reference(
+    tmp_path_factory: pytest.TempPathFactory, data_dir: Path, fill_rule_weights: Path
+):
+    """``(reference outputs folder, its image list)``: 8 photos, MegaLoc pairs (7 each)."""
+    from megaloc_sfm.cli import sfm as sfm_cli
+
+    root = tmp_path_factory.mktemp("extend_ref")
+    names = sorted(p.name for p in (data_dir / "sacre_coeur").glob("*.jpg"))
+    listed = root / "reference-images.txt"
+    listed.write_text("".join(f"{n}\n" for n in names if n not in EXTEND_NEW))
+    out = root / "ref"
+    argv = ["--images", str(data_dir / "sacre_coeur"), "--outputs", str(out), "--image-list"]
+    argv += [str(listed), "--num", "7", "--mapper", "global", "--weights", str(fill_rule_weights)]
+    argv += [*EXTEND_SETTINGS, "--set", "descriptors.preset=megaloc-max224"]
+    assert sfm_cli.main(argv) == 0
+    assert json.loads((out / "summary.json").read_text())["registered"] == 8
+    return out, listed
+
+
+def run_extend(data_dir: Path, ref: Path, out: Path, weights: Path, *extra: str) -> int:
+    """megaloc-extend of ``ref`` with the Sacre Coeur photos into ``out``; the exit status."""
+    from megaloc_sfm.cli import extend as extend_cli
+
+    argv = ["--reference", str(ref), "--images", str(data_dir / "sacre_coeur"), "--outputs"]
+    argv += [str(out), "--weights", str(weights), "--threads", PYCOLMAP_THREADS, *extra]
+    return extend_cli.main(argv)
+
+
+@pytest.fixture(scope="session")
+def extended(tmp_path_factory, data_dir: Path, extend_reference, fill_rule_weights: Path):
+    """``(reference, extension outputs, the reference's files before)``."""
+    ref, _ = extend_reference
+    before = snapshot(ref)
+    out = tmp_path_factory.mktemp("extended") / "out"
+    assert run_extend(data_dir, ref, out, fill_rule_weights) == 0
+    return ref, out, (before, snapshot(ref))
+
+
+def read_database(path: Path) -> tuple[dict[str, tuple[int, int]], set[tuple[int, int]]]:
+    """``({name: (image id, keypoints)}, {verified pair})`` of a database, read-only (pycolmap
+    would write its schema into the reference's)."""
+    from megaloc_sfm.colmap.checks import read_only_database
+
+    with read_only_database(path) as con:
+        images = {
+            n: (int(i), int(k))
+            for i, n, k in con.execute(
+                "SELECT images.image_id, name, rows FROM images JOIN keypoints "
+                "ON images.image_id = keypoints.image_id"
+            )
+        }
+        pairs = {
+            (int(p) // 2147483647, int(p) % 2147483647)
+            for (p,) in con.execute("SELECT pair_id FROM two_view_geometries WHERE rows > 0")
+        }
+    return images, pairs
