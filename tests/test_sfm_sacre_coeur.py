@@ -17,6 +17,8 @@ import numpy as np
 import pycolmap
 import pytest
 from conftest import PYCOLMAP_THREADS
+from pose_alignment import aligned_errors, model_poses
+from pose_alignment import spread as camera_spread
 
 from megaloc_sfm.cli import extend as extend_cli
 from megaloc_sfm.cli import localize as localize_cli
@@ -166,11 +168,6 @@ def test_rerun_skips_every_stage(full_run) -> None:
     assert s["registered"] == 10
 
 
-def _spread(centres: np.ndarray) -> float:
-    """RMS distance of camera centres ``[N, 3]`` to their mean."""
-    return float(np.sqrt(((centres - centres.mean(0)) ** 2).sum(1).mean()))
-
-
 def _localize(reference: Path, data_dir: Path, weights: Path, output: Path, *extra: str) -> int:
     return localize_cli.main(
         ["--reference", str(reference), "--reference-images", str(data_dir / "sacre_coeur"),
@@ -245,7 +242,9 @@ def test_localize_against_an_independent_reference(
     ).is_file()  # cached next to the reference
 
     # against the 10-image model, after aligning the two models with pycolmap
-    for n, (dt, dr) in _aligned_errors(ref_model, exhaustive10, pose_eval.read_poses(poses_path)):
+    full = reconstruction.read_model(exhaustive10 / "sfm")
+    poses = pose_eval.read_poses(poses_path)
+    for n, (dt, dr) in aligned_errors(ref_model, full, poses, QUERIES):
         print(f"{n}: centre error {dt:.2%} of the spread, rotation error {dr:.2f} deg")
         assert dr < 2.0 and dt < 0.05, (n, dt, dr)
 
@@ -264,55 +263,10 @@ def test_extend_an_independent_reference(
     assert s["new_registered"] == sorted(QUERIES) and s["registered"] == 10
     assert s["reference_moved"]["max"] == 0.0  # the reference's poses are kept
     rec = reconstruction.read_model(out / "sfm")
-    poses = {
-        im.name: (pose_eval.rotmat_to_quat(np.asarray(im.cam_from_world().rotation.matrix())),
-                  np.asarray(im.cam_from_world().translation))
-        for im in rec.images.values() if im.name in QUERIES
-    }  # fmt: skip
-    for n, (dt, dr) in _aligned_errors(rec, exhaustive10, poses):
+    full = reconstruction.read_model(exhaustive10 / "sfm")
+    for n, (dt, dr) in aligned_errors(rec, full, model_poses(rec, QUERIES), QUERIES):
         print(f"{n}: centre error {dt:.2%} of the spread, rotation error {dr:.2f} deg")
         assert dr < 1.0 and dt < 0.02, (n, dt, dr)
-
-
-def _aligned_errors(
-    model: pycolmap.Reconstruction, exhaustive10: Path, poses: dict[str, pose_eval.Pose]
-) -> list[tuple[str, tuple[float, float]]]:
-    """``(name, (centre error / spread, rotation error in deg))`` of ``poses`` (in
-    ``model``'s frame) against the 10-image model's, the two models aligned by pycolmap
-    (the spread: of the cameras of ``model`` but the queries)."""
-    full = reconstruction.read_model(exhaustive10 / "sfm")
-    names = [n for n in reconstruction.registered_names(model) if n not in QUERIES]
-    full_centres = reconstruction.camera_centers(full)
-    spread = _spread(np.stack([full_centres[n] for n in names]))
-    # same ids for the same names (else pycolmap's alignment aborts the process)
-    full_ids = {im.name: im.image_id for im in full.images.values()}
-    assert all(full_ids[im.name] == i for i, im in model.images.items())
-    sim = pycolmap.align_reconstructions_via_reprojections(model, full, 0.3, 8.0)
-    how = "reprojections"
-    if sim is None:  # too few images agree to 8 px: the camera centres alone
-        sim = pycolmap.align_reconstructions_via_proj_centers(model, full, 0.05 * spread)
-        how = "camera centres"
-    assert sim is not None
-    print(f"models aligned through {how}")
-    R, t = np.asarray(sim.rotation.matrix()), np.asarray(sim.translation)
-    gt = _gt_poses(full)
-    out = []
-    for n, p in poses.items():
-        dt, dr = pose_eval.pose_error(pose_eval.transform_pose(p, sim.scale, R, t), gt[n])
-        out.append((n, (dt / spread, dr)))
-    return out
-
-
-def _gt_poses(full: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    by_name = {im.name: im for im in full.images.values()}
-    out = {}
-    for n in QUERIES:
-        cam = by_name[n].cam_from_world()
-        out[n] = (
-            pose_eval.rotmat_to_quat(np.asarray(cam.rotation.matrix())),
-            np.asarray(cam.translation),
-        )
-    return out
 
 
 def test_localized_poses_match_the_full_model(
@@ -321,8 +275,8 @@ def test_localized_poses_match_the_full_model(
     _, full_out, _ = full_run
     full = reconstruction.read_model(full_out / "sfm")
     assert reconstruction.read_model(held_out / "sfm").num_reg_images() == 8
-    spread = _spread(np.stack(list(reconstruction.camera_centers(full).values())))
-    gt = _gt_poses(full)
+    spread = camera_spread(np.stack(list(reconstruction.camera_centers(full).values())))
+    gt = model_poses(full, QUERIES)
     poses_path = tmp_path / "loc" / "poses.txt"
     qdir = _query_dir(tmp_path, data_dir)
     assert (

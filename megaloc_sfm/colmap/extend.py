@@ -38,6 +38,7 @@ from .extend_reference import (
     CONFIG_NAME,
     ExtendError,
     Reference,
+    SharedCamera,
     align_to_reference,
     check_folder_cameras,
     check_images_present,
@@ -74,7 +75,8 @@ class _Plan:
     names: list[str]  # every image: the reference's and the new ones, sorted
     run: Runner
     replaced: list[Path]  # files no run recorded, that --overwrite replaces
-    camera: tuple[int, list[str]] | None  # camera mode single: the camera, who shares it
+    img_key: list[Any]  # what the descriptors stage is keyed on (:func:`.sfm.images_key`)
+    camera: SharedCamera | None  # camera mode single: the camera, who shares it
     ident: str | None  # SHA-256 of the weights (None: unknown)
     known: dict[str, Any] | None  # the weights' hash note to record
 
@@ -184,19 +186,20 @@ def _check(
         }
     )
     desc = outputs / DESCRIPTORS_NAME
+    img_key = images_key(images, names)
     ident, noted = stage_weights(
         run,
         conf["descriptors"],
         desc,
         images,
         names,
-        images_key(images, names),
+        img_key,
         desc in replaced,
         weights,
         model,
     )
     camera = shared_camera(ref, images, new)
-    return _Plan(ref, conf, new, names, run, replaced, camera, ident, noted)
+    return _Plan(ref, conf, new, names, run, replaced, img_key, camera, ident, noted)
 
 
 def _stages(
@@ -227,7 +230,7 @@ def _stages(
         images,
         names,
         desc_path,
-        images_key(images, names),
+        plan.img_key,
         plan.ident,
         desc_path in plan.replaced,
         weights=weights,
@@ -267,7 +270,7 @@ def _stages(
             "f": stage_settings(conf["features"]),
             "img": images_key(images, new),
             "ref": file_signature(ref.database),
-            "camera": list(plan.camera) if plan.camera else None,
+            "camera": [plan.camera.camera, plan.camera.same] if plan.camera else None,
         }
     )
 
@@ -288,11 +291,10 @@ def _stages(
         if plan.camera is None:
             features.extract_database(fconf, images, database, new)
         else:  # camera mode single: the reference's camera for the photos of its size
-            camera, same = plan.camera
+            camera, same, odd = plan.camera
             reader = {**fconf["reader"], "existing_camera_id": camera}
             if same:
                 features.extract_database({**fconf, "reader": reader}, images, database, same)
-            odd = [n for n in new if n not in set(same) and n not in set(ref.names)]
             if odd:
                 features.extract_database(
                     {**fconf, "camera_mode": "per_image"}, images, database, odd

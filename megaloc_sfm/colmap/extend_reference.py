@@ -13,7 +13,7 @@ import sqlite3
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import pycolmap
 
@@ -61,7 +61,6 @@ class Reference:
     conf: dict[str, Any]  # its config.yaml over megaloc-sfm's defaults
     names: list[str]  # every image of its database
     registered: list[str]  # the images of its model
-    centers: dict[str, Any]  # name -> camera centre [3] in the model
     rec: pycolmap.Reconstruction  # the model
     signature: list[Any]  # of its database and model files, when read (see :func:`signature`)
 
@@ -108,7 +107,6 @@ def read_reference(path: Path) -> Reference:
             f"{folder / DATABASE_NAME} lacks or numbers otherwise ({', '.join(missing[:5])}): "
             "they were not built together; run megaloc-sfm there again"
         )
-    centers = {im.name: im.projection_center() for im in rec.images.values() if im.has_pose}
     conf = reference_conf(folder / CONFIG_NAME)
     return Reference(
         folder,
@@ -117,7 +115,6 @@ def read_reference(path: Path) -> Reference:
         conf,
         names,
         registered,
-        centers,
         rec,
         seen,
     )
@@ -212,11 +209,18 @@ def extend_conf(ref: Reference, overrides: Mapping[str, Any] | None) -> dict[str
     return conf
 
 
-def shared_camera(ref: Reference, images: Path, new: Sequence[str]) -> tuple[int, list[str]] | None:
-    """``(camera id, the new photos that share it)`` when the reference's camera mode is
-    ``single``: the camera most of its images have, for the new photos of its size (the
-    others get cameras of their own, one each, with a warning; photos its database holds
-    already keep theirs); None for the other modes."""
+class SharedCamera(NamedTuple):
+    """Camera mode ``single``: the reference's camera and the new photos that share it."""
+
+    camera: int
+    same: list[str]  # the new photos of its size: they share it
+    odd: list[str]  # the new photos of other sizes: a camera each
+
+
+def shared_camera(ref: Reference, images: Path, new: Sequence[str]) -> SharedCamera | None:
+    """The camera most of the reference's images have, when its camera mode is ``single``,
+    with the new photos of its size and the others (with a warning); photos its database
+    holds already keep their cameras and are in neither. None for the other modes."""
     from collections import Counter
 
     from .features import image_size
@@ -225,9 +229,12 @@ def shared_camera(ref: Reference, images: Path, new: Sequence[str]) -> tuple[int
         return None
     camera = Counter(im.camera_id for im in ref.rec.images.values()).most_common(1)[0][0]
     size = (ref.rec.cameras[camera].width, ref.rec.cameras[camera].height)
-    fresh = [n for n in new if n not in set(ref.names)]  # the others have their camera
-    same = [n for n in fresh if image_size(images / n) == size]
-    odd = [n for n in fresh if n not in set(same)]
+    known = set(ref.names)
+    same: list[str] = []
+    odd: list[str] = []
+    for n in new:
+        if n not in known:  # the others have their camera
+            (same if image_size(images / n) == size else odd).append(n)
     if odd:
         logger.warning(
             "%d new photo(s) are not %dx%d, the size of the reference's camera (e.g. %s): they "
@@ -236,7 +243,7 @@ def shared_camera(ref: Reference, images: Path, new: Sequence[str]) -> tuple[int
             *size,
             odd[0],
         )
-    return int(camera), same
+    return SharedCamera(int(camera), same, odd)
 
 
 def check_folder_cameras(ref: Reference, images: Path, new: Sequence[str]) -> None:
@@ -273,16 +280,21 @@ def check_images_present(ref: Reference, images: Path) -> None:
         )
 
 
+def _centers(rec: pycolmap.Reconstruction) -> dict[str, Any]:
+    """Image name -> camera centre ``[3]`` of the posed images of ``rec``."""
+    return {im.name: im.projection_center() for im in rec.images.values() if im.has_pose}
+
+
 def _shared_centers(ref: Reference, rec: pycolmap.Reconstruction) -> tuple[Any, Any]:
     """The camera centres ``(in rec [M, 3], in the reference [M, 3])`` of the reference
     images both register."""
     import numpy as np
 
-    now = {im.name: im.projection_center() for im in rec.images.values() if im.has_pose}
-    shared = [n for n in ref.centers if n in now]
+    now, before = _centers(rec), _centers(ref.rec)
+    shared = [n for n in before if n in now]
     if not shared:
         return np.zeros((0, 3)), np.zeros((0, 3))
-    return np.stack([now[n] for n in shared]), np.stack([ref.centers[n] for n in shared])
+    return np.stack([now[n] for n in shared]), np.stack([before[n] for n in shared])
 
 
 def align_to_reference(ref: Reference, rec: pycolmap.Reconstruction) -> str | None:
