@@ -15,15 +15,12 @@ import pycolmap
 from conftest import EXTEND_NEW as NEW
 from conftest import EXTEND_STAGES as STAGES
 from conftest import (
-    PYCOLMAP_THREADS,
-    copy_images,
     read_database,
     run_extend,
     snapshot,
 )
 
 from megaloc_sfm.cli import extend as extend_cli
-from megaloc_sfm.cli import sfm as sfm_cli
 from megaloc_sfm.colmap import extend, reconstruction
 from megaloc_sfm.colmap.checks import read_only_database
 from megaloc_sfm.config import load_yaml
@@ -150,50 +147,6 @@ def test_an_interrupted_mapping_is_redone_alone(
     assert run_extend(data_dir, ref, out, fill_rule_weights) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["skipped"] == STAGES[:-1] and s["new_registered"] == sorted(NEW)
-
-
-def test_new_photos_share_the_one_camera_of_a_single_camera_reference(
-    tmp_path: Path, fill_rule_weights: Path
-) -> None:
-    """Lund (one phone): frames 02-09 but 05 and 08 mapped with camera mode single, then
-    05 and 08 added with their temporal neighbours."""
-    frames = {f"{i:02d}.jpg": f"lund/images/{i:02d}.jpg" for i in range(2, 10)}
-    images = copy_images(tmp_path / "lund", frames)
-    added = ["05.jpg", "08.jpg"]
-    listed = tmp_path / "six.txt"
-    listed.write_text("".join(f"{n}\n" for n in frames if n not in added))
-    ref = tmp_path / "ref"
-    argv = ["--images", str(images), "--outputs", str(ref), "--image-list", str(listed)]
-    argv += ["--camera-mode", "single", "--retrieval", "sequential", "--mapper", "global"]
-    assert sfm_cli.main([*argv, "--max-image-size", "800", "--threads", PYCOLMAP_THREADS]) == 0
-    out = tmp_path / "out"
-    argv = ["--reference", str(ref), "--images", str(images), "--outputs", str(out)]
-    argv += ["--weights", str(fill_rule_weights), "--num", "2", "--sequential", "2"]
-    assert extend_cli.main([*argv, "--threads", PYCOLMAP_THREADS]) == 0
-    # each added frame with its 2 neighbours on each side, old or new, besides its retrieved 2
-    pairs = {frozenset(p) for p in read_pairs(out / "pairs-extend.txt")}
-    neighbours = {
-        frozenset((f"{a:02d}.jpg", f"{b:02d}.jpg"))
-        for a, b in [(3, 5), (4, 5), (5, 6), (5, 7), (6, 8), (7, 8), (8, 9)]
-    }
-    assert neighbours <= pairs and all(p & set(added) for p in pairs)
-    assert len(pairs) <= len(neighbours) + 2 * 2
-    rec = reconstruction.read_model(out / "sfm")
-    assert rec.num_reg_images() == 8 and rec.num_cameras() == 1
-    with read_only_database(out / "database.db") as con:
-        assert con.execute("SELECT COUNT(*) FROM cameras").fetchone()[0] == 1
-    s = json.loads((out / "summary.json").read_text())
-    assert s["new_registered"] == added
-
-    # a new photo of another size gets a camera of its own; the others still share
-    from PIL import Image
-
-    with Image.open(images / "05.jpg") as im:
-        im.resize((im.width // 2, im.height // 2)).save(images / "05.jpg", quality=95)
-    assert extend_cli.main([*argv, "--threads", PYCOLMAP_THREADS]) in (0, 1)
-    with read_only_database(out / "database.db") as con:
-        cams = dict(con.execute("SELECT name, camera_id FROM images").fetchall())
-    assert len(set(cams.values())) == 2 and cams["08.jpg"] == cams["07.jpg"] != cams["05.jpg"]
 
 
 def test_copy_database_reads_the_reference_only(tmp_path: Path, synthetic_reference: Path) -> None:

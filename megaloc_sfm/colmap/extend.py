@@ -33,19 +33,17 @@ from ..config import merge_conf, save_yaml
 from . import features, matching, reconstruction
 from .checks import writable_folder
 from .descriptors_stage import descriptors_stage, stage_weights
+from .extend_cameras import CameraPlan, camera_plan, check_folder_cameras
 from .extend_database import copy_database, keep_reference_matches
 from .extend_reference import (
     CONFIG_NAME,
     ExtendError,
     Reference,
-    SharedCamera,
     align_to_reference,
-    check_folder_cameras,
     check_images_present,
     extend_conf,
     inside,
     read_reference,
-    shared_camera,
     signature,
 )
 from .extend_summary import finish
@@ -76,7 +74,7 @@ class _Plan:
     run: Runner
     replaced: list[Path]  # files no run recorded, that --overwrite replaces
     img_key: list[Any]  # what the descriptors stage is keyed on (:func:`.sfm.images_key`)
-    camera: SharedCamera | None  # camera mode single: the camera, who shares it
+    camera: CameraPlan | None  # camera modes single, per_folder: the reference's, who shares
     ident: str | None  # SHA-256 of the weights (None: unknown)
     known: dict[str, Any] | None  # the weights' hash note to record
 
@@ -198,7 +196,7 @@ def _check(
         weights,
         model,
     )
-    camera = shared_camera(ref, images, new)
+    camera = camera_plan(ref, images, new)
     return _Plan(ref, conf, new, names, run, replaced, img_key, camera, ident, noted)
 
 
@@ -270,7 +268,7 @@ def _stages(
             "f": stage_settings(conf["features"]),
             "img": images_key(images, new),
             "ref": file_signature(ref.database),
-            "camera": [plan.camera.camera, plan.camera.same] if plan.camera else None,
+            "camera": plan.camera.key() if plan.camera else None,
         }
     )
 
@@ -290,15 +288,14 @@ def _stages(
         fconf = conf["features"]
         if plan.camera is None:
             features.extract_database(fconf, images, database, new)
-        else:  # camera mode single: the reference's camera for the photos of its size
-            camera, same, odd = plan.camera
-            reader = {**fconf["reader"], "existing_camera_id": camera}
-            if same:
-                features.extract_database({**fconf, "reader": reader}, images, database, same)
-            if odd:
-                features.extract_database(
-                    {**fconf, "camera_mode": "per_image"}, images, database, odd
-                )
+        else:  # the reference's cameras for the photos that share them, new ones for the rest
+            for camera, same in plan.camera.shared.items():  # (pycolmap's per_folder makes
+                reader = {**fconf["reader"], "existing_camera_id": camera}  # new ones)
+                shared = {**fconf, "camera_mode": "single", "reader": reader}
+                features.extract_database(shared, images, database, same)
+            if plan.camera.rest:
+                rest = {**fconf, "camera_mode": plan.camera.rest_mode}
+                features.extract_database(rest, images, database, plan.camera.rest)
         return {"images": len(names), "new": len(new)}
 
     run.stage("features", feat_key, [database], log.wrap(make_features))

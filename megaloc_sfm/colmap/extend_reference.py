@@ -10,10 +10,10 @@ from __future__ import annotations
 import logging
 import os
 import sqlite3
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import pycolmap
 
@@ -207,60 +207,6 @@ def extend_conf(ref: Reference, overrides: Mapping[str, Any] | None) -> dict[str
             f"{err} (the reference's {ref.folder / CONFIG_NAME}, or --num, --sequential, --set)"
         ) from None
     return conf
-
-
-class SharedCamera(NamedTuple):
-    """Camera mode ``single``: the reference's camera and the new photos that share it."""
-
-    camera: int
-    same: list[str]  # the new photos of its size: they share it
-    odd: list[str]  # the new photos of other sizes: a camera each
-
-
-def shared_camera(ref: Reference, images: Path, new: Sequence[str]) -> SharedCamera | None:
-    """The camera most of the reference's images have, when its camera mode is ``single``,
-    with the new photos of its size and the others (with a warning); photos its database
-    holds already keep their cameras and are in neither. None for the other modes."""
-    from collections import Counter
-
-    from .features import image_size
-
-    if str(ref.conf["features"]["camera_mode"]).lower() != "single" or not ref.rec.images:
-        return None
-    camera = Counter(im.camera_id for im in ref.rec.images.values()).most_common(1)[0][0]
-    size = (ref.rec.cameras[camera].width, ref.rec.cameras[camera].height)
-    known = set(ref.names)
-    same: list[str] = []
-    odd: list[str] = []
-    for n in new:
-        if n not in known:  # the others have their camera
-            (same if image_size(images / n) == size else odd).append(n)
-    if odd:
-        logger.warning(
-            "%d new photo(s) are not %dx%d, the size of the reference's camera (e.g. %s): they "
-            "get a camera each",
-            len(odd),
-            *size,
-            odd[0],
-        )
-    return SharedCamera(int(camera), same, odd)
-
-
-def check_folder_cameras(ref: Reference, images: Path, new: Sequence[str]) -> None:
-    """Camera mode ``per_folder`` shares a camera per sub-folder: refuse new photos of
-    several sizes in one, before anything is written."""
-    from .features import FeatureError, check_shared_sizes
-
-    if str(ref.conf["features"]["camera_mode"]).lower() != "per_folder":
-        return
-    try:
-        check_shared_sizes(images, new, "per_folder")
-    except FeatureError as err:
-        raise ExtendError(
-            f"{str(err).split('; use --camera-mode')[0]}; the reference's camera mode "
-            "per_folder gives the new photos of each sub-folder one camera: put photos of "
-            "other sizes in sub-folders of their own"
-        ) from None
 
 
 def inside(path: Path, folder: Path) -> bool:

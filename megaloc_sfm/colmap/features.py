@@ -195,8 +195,7 @@ def check_shared_sizes(image_dir: Path, names: Sequence[str], mode: str) -> None
         return
     sizes: dict[str, dict[tuple[int, int], str]] = {}
     for n in names:
-        group = "" if mode == "single" else n.rsplit("/", 1)[0] if "/" in n else "."
-        sizes.setdefault(group, {}).setdefault(image_size(image_dir / n), n)
+        sizes.setdefault(camera_group(n, mode), {}).setdefault(image_size(image_dir / n), n)
     for group, found in sizes.items():
         if len(found) > 1:
             shown = ", ".join(f"{w}x{h} ({n})" for (w, h), n in list(found.items())[:3])
@@ -205,6 +204,14 @@ def check_shared_sizes(image_dir: Path, names: Sequence[str], mode: str) -> None
                 f"camera_mode {mode} shares one camera, but {where} have {len(found)} sizes: "
                 f"{shown}; use --camera-mode per_image or auto"
             )
+
+
+def camera_group(name: str, mode: str) -> str:
+    """The group of images that share a camera in camera ``mode``: every image in
+    ``single``, the images of one sub-folder in ``per_folder`` (``.`` for the top)."""
+    if mode == "single":
+        return ""
+    return name.rsplit("/", 1)[0] if "/" in name else "."
 
 
 def image_size(path: Path) -> tuple[int, int]:

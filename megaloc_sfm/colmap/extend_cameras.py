@@ -1,0 +1,126 @@
+"""megaloc-extend's cameras: the new photos share the reference's cameras as its camera
+mode has its own photos share them.
+
+- ``single``: the photos of the size of the reference's camera share it; the others get a
+  camera each.
+- ``per_folder``: the photos of a sub-folder the reference has share that sub-folder's
+  camera (of their size); the photos of new sub-folders get a camera per sub-folder.
+- ``per_image`` and ``auto``: every new photo gets a camera of its own, as pycolmap gives.
+
+Photos the reference's database holds already (ones its mapping left out) keep theirs.
+"""
+
+from __future__ import annotations
+
+import logging
+import sqlite3
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from .checks import read_only_database
+from .extend_reference import ExtendError, Reference
+
+logger = logging.getLogger(__name__)
+
+SHARING_MODES = ("single", "per_folder")
+
+
+class CameraPlan(NamedTuple):
+    """Which of the reference's cameras the new photos share (camera modes ``single`` and
+    ``per_folder``)."""
+
+    mode: str  # the reference's camera mode: single or per_folder
+    shared: dict[int, list[str]]  # a camera of the reference -> the new photos that share it
+    rest: list[str]  # the new photos that get cameras of their own (see :attr:`rest_mode`)
+
+    @property
+    def rest_mode(self) -> str:
+        """How the others get cameras: one each (``single``), one per sub-folder."""
+        return "per_image" if self.mode == "single" else self.mode
+
+    def key(self) -> list[Any]:
+        """What the features stage is keyed on (in mode ``single`` with one camera, as
+        megaloc-extend's first version keyed it)."""
+        if self.mode == "single" and len(self.shared) == 1:
+            ((camera, same),) = self.shared.items()
+            return [camera, same]
+        return [self.mode, sorted([c, n] for c, n in self.shared.items()), self.rest]
+
+
+def database_cameras(path: Path) -> dict[str, tuple[int, int, int]]:
+    """Image name -> ``(camera id, width, height)`` in the COLMAP database ``path``
+    (read-only)."""
+    try:
+        with read_only_database(path) as con:
+            rows = con.execute(
+                "SELECT images.name, images.camera_id, cameras.width, cameras.height "
+                "FROM images JOIN cameras ON images.camera_id = cameras.camera_id"
+            ).fetchall()
+    except sqlite3.Error as err:
+        raise ExtendError(f"cannot read the cameras of the database {path} ({err})") from None
+    return {str(n): (int(c), int(w), int(h)) for n, c, w, h in rows}
+
+
+def camera_plan(ref: Reference, images: Path, new: Sequence[str]) -> CameraPlan | None:
+    """The cameras of the reference the new photos share, in its camera mode ``single``
+    or ``per_folder``; None for the other modes (pycolmap gives every photo its own).
+
+    A group's camera (:func:`camera_group`) of a size is the one most of the reference's
+    images of that group and size have; new photos of a size the group has no camera of
+    get new ones, with a warning when the group is the reference's.
+    """
+    from .features import camera_group, image_size
+
+    mode = str(ref.conf["features"]["camera_mode"]).lower()
+    if mode not in SHARING_MODES:
+        return None
+    counts: dict[tuple[str, int, int], Counter[int]] = {}
+    for name, (camera, w, h) in database_cameras(ref.database).items():
+        counts.setdefault((camera_group(name, mode), w, h), Counter())[camera] += 1
+    cameras = {k: c.most_common(1)[0][0] for k, c in counts.items()}
+    groups = {g for g, _, _ in cameras}
+    known = set(ref.names)  # the others have their camera
+    shared: dict[int, list[str]] = {}
+    rest: list[str] = []
+    odd: list[str] = []  # of a group of the reference, of another size
+    for n in new:
+        if n in known:
+            continue
+        group = camera_group(n, mode)
+        camera = cameras.get((group, *image_size(images / n)))
+        if camera is not None:
+            shared.setdefault(camera, []).append(n)
+        else:
+            rest.append(n)
+            if group in groups:
+                odd.append(n)
+    if odd:
+        where = "the reference's camera" if mode == "single" else "their sub-folder's camera"
+        gets = "a camera each" if mode == "single" else "a new camera per sub-folder"
+        logger.warning(
+            "%d new photo(s) are not of the size of %s (e.g. %s): they get %s",
+            len(odd),
+            where,
+            odd[0],
+            gets,
+        )
+    return CameraPlan(mode, shared, rest)
+
+
+def check_folder_cameras(ref: Reference, images: Path, new: Sequence[str]) -> None:
+    """Camera mode ``per_folder`` shares a camera per sub-folder: refuse new photos of
+    several sizes in one, before anything is written."""
+    from .features import FeatureError, check_shared_sizes
+
+    if str(ref.conf["features"]["camera_mode"]).lower() != "per_folder":
+        return
+    try:
+        check_shared_sizes(images, new, "per_folder")
+    except FeatureError as err:
+        raise ExtendError(
+            f"{str(err).split('; use --camera-mode')[0]}; the reference's camera mode "
+            "per_folder gives the new photos of each sub-folder one camera: put photos of "
+            "other sizes in sub-folders of their own"
+        ) from None
