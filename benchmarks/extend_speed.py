@@ -8,10 +8,11 @@ Two cases, each with ``--added`` frames held out of a reference and then added:
 ``inside`` (every 5th frame: photos between mapped ones) and ``end`` (the walk's last
 frames: the map grown past its edge). The reference is mapped from the other frames
 (megaloc-sfm, MegaLoc pairs with the ``--sequential`` temporal neighbours of each frame,
-the global mapper: walks defeat the incremental one); then the frames are added three
+the global mapper: walks defeat the incremental one); then the frames are added four
 ways, in one run:
 
 - ``megaloc-extend`` (the reference only read; its poses kept);
+- ``megaloc-extend --no-bridge`` (the photos the continued mapping leaves out stay out);
 - ``megaloc-sfm`` run again on a copy of the reference's folder with every frame (what
   a megaloc-sfm user would do: the descriptors are reused, SIFT, matching and mapping
   are redone for all);
@@ -19,7 +20,8 @@ ways, in one run:
 
 Printed: seconds of each stage, the frames registered, and how far the added frames lie
 from where the from-scratch model puts them (camera centres, after the least-squares
-similarity transform between the two models' other frames, as a share of their spread).
+similarity transform between the two models' other frames, as a share of their spread;
+"near": aligned on the other frames within 6 places of an added one instead).
 ``--fill-rule`` uses the deterministic test weights (only the timings and the pipeline
 are meaningful then).
 """
@@ -80,17 +82,51 @@ def added_error(model: Path, scratch: Path, added: list[str]) -> dict[str, float
     return {"added": worst(got), "others": worst(shared)}
 
 
+def near_error(
+    model: Path, scratch: Path, added: list[str], names: list[str], window: int = 6
+) -> float | None:
+    """The same for the added frames alone, the models aligned on the other frames within
+    ``window`` places (name order) of an added one: how well the added frames sit among
+    their neighbours, whatever the rest of the walk does."""
+    import pycolmap
+
+    a, b = centres(model), centres(scratch)
+    place = {n: i for i, n in enumerate(names)}
+    near = [
+        n
+        for n in names
+        if n not in added
+        and n in a
+        and n in b
+        and min(abs(place[n] - place[m]) for m in added) <= window
+    ]
+    got = [n for n in added if n in a and n in b]
+    if len(near) < 3 or not got:
+        return None
+    m = np.asarray(
+        pycolmap.estimate_sim3d(
+            np.stack([a[n] for n in near]), np.stack([b[n] for n in near])
+        ).matrix()
+    )
+    tgt = np.stack([b[n] for n in near + got])
+    spread = float(np.sqrt(((tgt - tgt.mean(0)) ** 2).sum(1).mean()))
+    moved = [np.linalg.norm(m[:, :3] @ a[n] + m[:, 3] - b[n]) for n in got]
+    return round(float(max(moved)) / spread, 5)
+
+
 def run_case(
     held: list[str], names: list[str], tmp: Path, common: list[str], wargs: list[str], size: int
 ) -> dict[str, Any]:
-    """The reference without ``held``, then ``held`` added three ways (see the docstring)."""
+    """The reference without ``held``, then ``held`` added four ways (see the docstring)."""
     from megaloc_sfm.cli import extend as extend_cli
     from megaloc_sfm.cli import sfm as sfm_cli
 
     tmp.mkdir()
     first = tmp / "first.txt"
     first.write_text("".join(f"{n}\n" for n in names if n not in held))
-    ref, again, scratch, ext = (tmp / n for n in ("ref", "again", "scratch", "ext"))
+    ref, again, scratch, ext, plain = (
+        tmp / n for n in ("ref", "again", "scratch", "ext", "no-bridge")
+    )
     sfm = ["--images", str(IMAGES), "--mapper", "global", *common, *wargs]
     sfm += ["--max-image-size", str(size)]
     res = {}
@@ -102,14 +138,23 @@ def run_case(
     shutil.copytree(ref, again)
     argv = ["--reference", str(ref), "--images", str(IMAGES), "--outputs", str(ext)]
     res["megaloc-extend"] = timed(extend_cli.main, [*argv, *common, *wargs], ext / "summary.json")
+    argv[argv.index(str(ext))] = str(plain)
+    res["megaloc-extend --no-bridge"] = timed(
+        extend_cli.main, [*argv, *common, *wargs, "--no-bridge"], plain / "summary.json"
+    )
     res["megaloc-sfm again"] = timed(
         sfm_cli.main, [*sfm, "--outputs", str(again)], again / "summary.json"
     )
     res["megaloc-sfm from scratch"] = timed(
         sfm_cli.main, [*sfm, "--outputs", str(scratch)], scratch / "summary.json"
     )
-    for key, out in (("megaloc-extend", ext), ("megaloc-sfm again", again)):
+    runs = (("megaloc-extend", ext), ("megaloc-extend --no-bridge", plain))
+    for key, out in (*runs, ("megaloc-sfm again", again)):
+        if not (out / "sfm" / "images.bin").is_file():  # no added frame registered
+            res[key]["added_registered"] = 0
+            continue
         res[key]["added_error"] = added_error(out / "sfm", scratch / "sfm", held)
+        res[key]["near_error"] = near_error(out / "sfm", scratch / "sfm", held, names)
         res[key]["added_registered"] = len(set(held) & set(centres(out / "sfm")))
     return res
 
@@ -155,7 +200,7 @@ def main() -> int:
         print(
             f"{'run':<26}{'registered':>11}{'added':>7}"
             + "".join(f"{s:>13}" for s in STAGES)
-            + f"{'total s':>9}{'added err':>11}{'others err':>12}"
+            + f"{'total s':>9}{'added err':>11}{'others err':>12}{'near err':>10}"
         )
         for name, r in res.items():
             secs, err = r["seconds"], r.get("added_error") or {}
@@ -167,6 +212,7 @@ def main() -> int:
                     f"{f'{err[k]:.2%}' if k in err else '':>{w}}"
                     for k, w in (("added", 11), ("others", 12))
                 )
+                + (f"{r['near_error']:>10.2%}" if r.get("near_error") is not None else "")
             )
         e, a, s = (
             res[k]["wall"]
@@ -177,7 +223,8 @@ def main() -> int:
         )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        keep = ("rc", "wall", "registered", "images", "seconds", "added_error", "added_registered")
+        keep = ("rc", "wall", "registered", "images", "seconds", "bridged")
+        keep += ("added_error", "near_error", "added_registered")
         figures = {
             case: {
                 "added": cases[case],

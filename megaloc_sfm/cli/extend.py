@@ -64,6 +64,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="let bundle adjustment refine the reference's camera poses too (the model is then "
         "moved back to the reference's frame); by default they are kept as they are",
     )
+    p.add_argument(
+        "--no-bridge",
+        action="store_true",
+        help="leave out the new photos the continued mapping cannot register (by default they "
+        "are posed through a small model of their own with their registered neighbours, then "
+        "refined against the model: photos past the edge of the reference's map)",
+    )
     p.add_argument("--threads", type=int, default=None, help="pycolmap threads (-1: all cores)")
     add_set_arg(p, "mapping.incremental.mapper.abs_pose_min_num_inliers=20 pairs.min_score=0.2")
     p.add_argument("--overwrite", action="store_true", help="replace files no run recorded")
@@ -93,6 +100,7 @@ def _body(args: argparse.Namespace) -> int:
             args.outputs,
             image_list=args.image_list,
             refine_existing=args.refine_existing,
+            bridge=not args.no_bridge,
             weights=args.weights,
             overwrite=args.overwrite,
             verbose=bool(args.verbose),

@@ -14,7 +14,8 @@ stage, each resumable as megaloc-sfm's are (``stages.json``):
 5. mapping: pycolmap's incremental mapper continues the reference model, registering
    the new photos with the reference's poses kept as they are; with ``refine_existing``
    bundle adjustment refines them too, and the model is then taken back to the
-   reference's frame.
+   reference's frame. The new photos it leaves out (past the edge of the reference's
+   map) are then bridged (:mod:`.extend_bridge`).
 
 ``outputs`` is then a megaloc-sfm outputs folder of all the images: megaloc-localize
 and another megaloc-extend take it as their reference.
@@ -33,6 +34,8 @@ from ..config import merge_conf, save_yaml
 from . import features, matching, reconstruction
 from .checks import writable_folder
 from .descriptors_stage import descriptors_stage, stage_weights
+from .extend_bridge import HOPS, ROUNDS
+from .extend_bridge import bridge as bridge_photos
 from .extend_cameras import CameraPlan, camera_plan, check_folder_cameras
 from .extend_database import copy_database, keep_reference_matches
 from .extend_reference import (
@@ -48,6 +51,7 @@ from .extend_reference import (
 )
 from .extend_summary import finish
 from .folder_lock import hold_outputs, reading_outputs
+from .reconstruction import registered_names
 from .runner import RUN_RECORD, ColmapLog, PycolmapStderr, Runner
 from .sfm import DESCRIPTORS_NAME, RUN_FILES, WORK_NAME, images_key, scan_images, stage_settings
 from .sfm_conf import mapping_settings
@@ -87,6 +91,7 @@ def main(
     *,
     image_list: Path | Sequence[str] | None = None,
     refine_existing: bool = False,
+    bridge: bool = True,
     weights: str | Path | None = None,
     model: Any | None = None,
     overwrite: bool = False,
@@ -107,6 +112,9 @@ def main(
         outputs: a new folder (or one an earlier run of this command wrote).
         refine_existing: let bundle adjustment refine the reference's camera poses too
             (default: they are kept as they are, and so is the model's frame).
+        bridge: pose the new photos the continued mapping leaves out (past the edge of
+            the reference's map) through a small model of their own
+            (:mod:`.extend_bridge`).
     Returns:
         ``outputs / "sfm"``, the extended model.
     Raises:
@@ -131,7 +139,9 @@ def main(
                     logger.info("%s or the reference changed meanwhile: checking again", outputs)
                     plan = check()
                 with ColmapLog(outputs, verbose) as log:
-                    return _stages(plan, images, outputs, refine_existing, weights, model, log)
+                    return _stages(
+                        plan, images, outputs, (refine_existing, bridge), weights, model, log
+                    )
 
 
 def _check(
@@ -204,12 +214,14 @@ def _stages(
     plan: _Plan,
     images: Path,
     outputs: Path,
-    refine_existing: bool,
+    how: tuple[bool, bool],
     weights: str | Path | None,
     model: Any | None,
     log: ColmapLog,
 ) -> Path:
-    """Run (or skip) every stage, the folders locked and checked."""
+    """Run (or skip) every stage, the folders locked and checked; ``how``: whether the
+    reference's poses are refined, and whether the photos left out are bridged."""
+    refine_existing, bridge = how
     ref, conf, run, new, names = plan.ref, plan.conf, plan.run, plan.new, plan.names
     desc_path, pairs_path = outputs / DESCRIPTORS_NAME, outputs / PAIRS_NAME
     database, sfm_dir, work = outputs / DATABASE_NAME, outputs / SFM_NAME, outputs / WORK_NAME
@@ -313,10 +325,10 @@ def _stages(
     match_info = run.stage("matching", match_key, [database], log.wrap(make_matches), owns=[])
 
     # 5. the reference model continued
-    map_key = fingerprint(
-        {"m": mapping_settings(conf["mapping"]), "k": match_key, "refine": bool(refine_existing)},
-        sorted(ref.model.glob("*.bin")),
-    )
+    settings = {"m": mapping_settings(conf["mapping"]), "k": match_key, "refine": refine_existing}
+    if bridge:
+        settings["bridge"] = {"hops": HOPS, "rounds": ROUNDS}
+    map_key = fingerprint(settings, sorted(ref.model.glob("*.bin")))
 
     def make_models() -> dict[str, Any]:
         shutil.rmtree(work, ignore_errors=True)  # what an interrupted run left
@@ -332,9 +344,18 @@ def _stages(
         if refine_existing:  # bundle adjustment moved the frame: back to the reference's
             for rec in models.values():
                 aligned = align_to_reference(ref, rec) or aligned
+        bridged: list[str] = []
+        if bridge and models:  # into the model that holds the most of the reference
+            held = set(ref.registered)
+            main = max(models, key=lambda k: len(set(registered_names(models[k])) & held))
+            todo = set(new) - {n for rec in models.values() for n in registered_names(rec)}
+            if todo:
+                models[main], bridged = bridge_photos(
+                    models[main], conf["mapping"], database, images, work / "bridge", sorted(todo)
+                )
         counts = reconstruction.save_models(models, sfm_dir)
         shutil.rmtree(work, ignore_errors=True)
-        return {"models": counts, "aligned": aligned}
+        return {"models": counts, "aligned": aligned, "bridged": bridged}
 
     map_info = run.stage("mapping", map_key, [sfm_dir], log.wrap(make_models), owns=[sfm_dir, work])
     return finish(

@@ -89,9 +89,9 @@ def camera_plan(ref: Reference, images: Path, new: Sequence[str]) -> CameraPlan 
         if n in known:
             continue
         group = camera_group(n, mode)
-        camera = cameras.get((group, *image_size(images / n)))
-        if camera is not None:
-            shared.setdefault(camera, []).append(n)
+        found = cameras.get((group, *image_size(images / n)))
+        if found is not None:
+            shared.setdefault(found, []).append(n)
         else:
             rest.append(n)
             if group in groups:

@@ -37,6 +37,7 @@ def finish(
         "new_images": len(new),
         "refine_existing": bool(refine_existing),
         "aligned_to_reference": map_info.get("aligned"),
+        "bridged": map_info.get("bridged", []),
         "models": map_info.get("models", []),
         "pairs": {
             "listed": pair_info.get("pairs"),
