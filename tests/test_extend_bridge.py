@@ -14,8 +14,9 @@ from pose_alignment import aligned_errors, model_poses
 
 from megaloc_sfm.cli import extend as extend_cli
 from megaloc_sfm.cli import sfm as sfm_cli
-from megaloc_sfm.colmap import reconstruction
+from megaloc_sfm.colmap import extend_bridge, reconstruction
 from megaloc_sfm.colmap.extend_bridge import disagreement, neighbourhood, similarity_from_poses
+from megaloc_sfm.config import load_yaml
 
 
 def test_the_neighbourhood_is_the_registered_images_within_the_hops() -> None:
@@ -60,7 +61,9 @@ def test_the_similarity_of_cameras_along_a_line_is_recovered() -> None:
         similarity_from_poses(rots[:2], np.zeros((2, 3)), moved_rots[:2], moved[:2])
 
 
-def test_photos_past_the_end_of_a_walk_are_bridged(tmp_path: Path, fill_rule_weights: Path):
+def test_photos_past_the_end_of_a_walk_are_bridged(
+    tmp_path: Path, fill_rule_weights: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Lund frames 14-24 mapped, then 25-27 added: past the end of the map, they see too
     few of its points for the mapper (none registers without the bridge)."""
     frames = {f"{i:02d}.jpg": f"lund/images/{i:02d}.jpg" for i in range(14, 28)}
@@ -80,6 +83,18 @@ def test_photos_past_the_end_of_a_walk_are_bridged(tmp_path: Path, fill_rule_wei
     assert extend_cli.main([*argv, "--outputs", str(without), "--no-bridge"]) == 1
     s = json.loads((without / "summary.json").read_text())
     assert s["new_registered"] == [] and s["bridged"] == []
+    # pycolmap failing inside the bridge leaves the model as the mapper left it
+    left = reconstruction.read_model(without / "sfm")
+    mapping = load_yaml(without / "config.yaml")["mapping"]
+
+    def fails(*args: object) -> None:
+        raise RuntimeError("no model")
+
+    monkeypatch.setattr(extend_bridge, "_sub_model", fails)
+    work = tmp_path / "work"
+    got, names = extend_bridge.bridge(left, mapping, without / "database.db", images, work, added)
+    assert got is left and names == [] and not work.exists()
+    monkeypatch.undo()
 
     out = tmp_path / "out"
     assert extend_cli.main([*argv, "--outputs", str(out)]) == 0

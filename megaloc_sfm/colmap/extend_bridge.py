@@ -138,27 +138,44 @@ def bridge(
     if not wanted or len(near) < 2:
         return rec, []
     try:
-        sub = _sub_model(mapping, database, images, work / "sub", wanted, near, ids)
-        if sub is None:
-            return rec, []
-        got = [i for i in wanted if i in sub.images and sub.images[i].has_pose]
-        got = [i for i in got if sub.images[i].frame_id == i and not rec.exists_frame(i)]
-        need = int(inc.get_mapper().abs_pose_min_num_inliers)
-        out = rec
-        while got:  # until every photo added sees enough points
-            added = _added(rec, sub, got, inc, database, images, work / "triangulated")
-            if added is None:
-                return rec, []
-            kept = [i for i in got if added.images[i].num_points3D >= need]
-            out = added if kept == got else rec
-            if kept == got:
-                break
-            logger.info(
-                "bridge: %d photo(s) see under %d points, left out", len(got) - len(kept), need
-            )
-            got = kept
+        return _bridged(rec, mapping, inc, database, images, work, wanted, near, ids)
+    except (RuntimeError, ValueError) as err:  # pycolmap's: the photos stay out, as they were
+        logger.warning("the bridge failed (%s): %d photo(s) stay out", err, len(wanted))
+        return rec, []
     finally:
         shutil.rmtree(work, ignore_errors=True)
+
+
+def _bridged(
+    rec: pycolmap.Reconstruction,
+    mapping: Mapping[str, Any],
+    inc: pycolmap.IncrementalPipelineOptions,
+    database: Path,
+    images: Path,
+    work: Path,
+    wanted: Sequence[int],
+    near: set[int],
+    ids: Mapping[str, int],
+) -> tuple[pycolmap.Reconstruction, list[str]]:
+    """:func:`bridge` once its photos ``wanted`` and their neighbourhood ``near`` are
+    known."""
+    sub = _sub_model(mapping, database, images, work / "sub", wanted, near, ids)
+    if sub is None:
+        return rec, []
+    got = [i for i in wanted if i in sub.images and sub.images[i].has_pose]
+    got = [i for i in got if sub.images[i].frame_id == i and not rec.exists_frame(i)]
+    need = int(inc.get_mapper().abs_pose_min_num_inliers)
+    out = rec
+    while got:  # until every photo added sees enough points
+        added = _added(rec, sub, got, inc, database, images, work / "triangulated")
+        if added is None:
+            return rec, []
+        kept = [i for i in got if added.images[i].num_points3D >= need]
+        out = added if kept == got else rec
+        if kept == got:
+            break
+        logger.info("bridge: %d photo(s) see under %d points, left out", len(got) - len(kept), need)
+        got = kept
     names = sorted(out.images[i].name for i in got)
     if names:
         logger.info("bridged %d photo(s) the mapper left out: %s", len(names), ", ".join(names[:5]))
