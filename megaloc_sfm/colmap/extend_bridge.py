@@ -27,7 +27,7 @@ import logging
 import shutil
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pycolmap
@@ -42,6 +42,14 @@ ROUNDS = 3  # of triangulation, bundle adjustment and filtering
 MAX_SHIFT = 0.25  # the small model is used when its cameras agree with the continued
 MAX_TURN = 10.0  # model's within 25% of their spread and 10 degrees
 PAIR_ID_BASE = 2147483647  # COLMAP's pair id: id1 * base + id2
+
+
+class _Files(NamedTuple):
+    """Where the bridge reads and writes."""
+
+    database: Path  # the extension's database
+    images: Path
+    work: Path  # a scratch folder
 
 
 def neighbourhood(
@@ -138,7 +146,16 @@ def bridge(
     if not wanted or len(near) < 2:
         return rec, []
     try:
-        return _bridged(rec, mapping, inc, database, images, work, wanted, near, ids)
+        files = _Files(database, images, work)
+        return _bridged(
+            rec,
+            mapping,
+            inc,
+            files,
+            wanted,
+            sorted(n for n, i in ids.items() if i in near or i in wanted),
+            near,
+        )
     except (RuntimeError, ValueError) as err:  # pycolmap's: the photos stay out, as they were
         logger.warning("the bridge failed (%s): %d photo(s) stay out", err, len(wanted))
         return rec, []
@@ -150,16 +167,14 @@ def _bridged(
     rec: pycolmap.Reconstruction,
     mapping: Mapping[str, Any],
     inc: pycolmap.IncrementalPipelineOptions,
-    database: Path,
-    images: Path,
-    work: Path,
+    files: _Files,
     wanted: Sequence[int],
+    names: list[str],
     near: set[int],
-    ids: Mapping[str, int],
 ) -> tuple[pycolmap.Reconstruction, list[str]]:
     """:func:`bridge` once its photos ``wanted`` and their neighbourhood ``near`` are
-    known."""
-    sub = _sub_model(mapping, database, images, work / "sub", wanted, near, ids)
+    known (``names``: of both)."""
+    sub = _sub_model(mapping, files, names, set(wanted), near)
     if sub is None:
         return rec, []
     got = [i for i in wanted if i in sub.images and sub.images[i].has_pose]
@@ -167,7 +182,7 @@ def _bridged(
     need = int(inc.get_mapper().abs_pose_min_num_inliers)
     out = rec
     while got:  # until every photo added sees enough points
-        added = _added(rec, sub, got, inc, database, images, work / "triangulated")
+        added = _added(rec, sub, got, inc, files)
         if added is None:
             return rec, []
         kept = [i for i in got if added.images[i].num_points3D >= need]
@@ -176,35 +191,27 @@ def _bridged(
             break
         logger.info("bridge: %d photo(s) see under %d points, left out", len(got) - len(kept), need)
         got = kept
-    names = sorted(out.images[i].name for i in got)
-    if names:
-        logger.info("bridged %d photo(s) the mapper left out: %s", len(names), ", ".join(names[:5]))
-    return out, names
+    done = sorted(out.images[i].name for i in got)
+    if done:
+        logger.info("bridged %d photo(s) the mapper left out: %s", len(done), ", ".join(done[:5]))
+    return out, done
 
 
 def _sub_model(
-    mapping: Mapping[str, Any],
-    database: Path,
-    images: Path,
-    work: Path,
-    wanted: Sequence[int],
-    near: set[int],
-    ids: Mapping[str, int],
+    mapping: Mapping[str, Any], files: _Files, names: list[str], wanted: set[int], near: set[int]
 ) -> pycolmap.Reconstruction | None:
-    """The global mapper's model of ``wanted`` and ``near`` holding the most of ``wanted``
-    (with two of ``near`` at least), or None."""
+    """The global mapper's model of the images ``names`` (``wanted`` and ``near``) that
+    holds the most of ``wanted`` (with two of ``near`` at least), or None."""
     from .reconstruction import run_mapping
 
-    keep = set(wanted) | near
-    names = sorted(n for n, i in ids.items() if i in keep)
     conf = {**mapping, "mapper": "global"}
     conf["global"] = {**(mapping.get("global") or {}), "image_names": names}
-    models = run_mapping(conf, database, images, work)
+    models = run_mapping(conf, files.database, files.images, files.work / "sub")
     best, score = None, 0
     for model in models.values():
         posed = {i for i, im in model.images.items() if im.has_pose}
-        if len(posed & near) >= 2 and len(posed & set(wanted)) > score:
-            best, score = model, len(posed & set(wanted))
+        if len(posed & near) >= 2 and len(posed & wanted) > score:
+            best, score = model, len(posed & wanted)
     return best
 
 
@@ -213,9 +220,7 @@ def _added(
     sub: pycolmap.Reconstruction,
     got: Sequence[int],
     inc: pycolmap.IncrementalPipelineOptions,
-    database: Path,
-    images: Path,
-    work: Path,
+    files: _Files,
 ) -> pycolmap.Reconstruction | None:
     """A copy of ``rec`` with the images ``got`` of ``sub`` added, moved into its frame,
     and refined; None when ``sub``'s other images disagree with ``rec``'s (see
@@ -253,10 +258,11 @@ def _added(
         )
         out.add_image_with_trivial_frame(image, im.cam_from_world())
     mapper = inc.get_mapper()
+    work = files.work / "triangulated"
     work.mkdir(parents=True, exist_ok=True)
     for _ in range(ROUNDS):
         out = pycolmap.triangulate_points(
-            out, database, images, work, clear_points=False, options=inc
+            out, files.database, files.images, work, clear_points=False, options=inc
         )
         config = pycolmap.BundleAdjustmentConfig()
         for im in out.images.values():
