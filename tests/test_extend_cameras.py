@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from conftest import PYCOLMAP_THREADS, copy_images
 
 from megaloc_sfm.cli import extend as extend_cli
@@ -13,7 +14,7 @@ from megaloc_sfm.cli import sfm as sfm_cli
 from megaloc_sfm.colmap import reconstruction
 from megaloc_sfm.colmap.checks import read_only_database
 from megaloc_sfm.colmap.extend_cameras import CameraPlan, camera_plan
-from megaloc_sfm.colmap.extend_reference import read_reference
+from megaloc_sfm.colmap.extend_reference import ExtendError, read_reference
 from megaloc_sfm.io.pairs import read_pairs
 
 
@@ -116,3 +117,72 @@ def test_camera_plan_keys() -> None:
     assert CameraPlan("single", {}, ["odd.jpg"]).rest_mode == "per_image"
     plan = CameraPlan("per_folder", {2: ["b/1.jpg"], 1: ["a/1.jpg"]}, ["c/1.jpg"])
     assert plan.key() == ["per_folder", [[1, ["a/1.jpg"]], [2, ["b/1.jpg"]]], ["c/1.jpg"]]
+
+
+def _fake_reference(tmp_path: Path, mode: str, cameras: dict[str, tuple[int, int, int]]):
+    """A Reference whose database holds ``{name: (camera id, width, height)}`` (the tables
+    camera_plan reads) and whose photos are blank images of those sizes."""
+    import sqlite3
+
+    from megaloc_sfm.colmap.extend_reference import Reference
+
+    db = tmp_path / "database.db"
+    with sqlite3.connect(db) as con:
+        con.execute("CREATE TABLE cameras (camera_id INTEGER, width INTEGER, height INTEGER)")
+        con.execute("CREATE TABLE images (image_id INTEGER, name TEXT, camera_id INTEGER)")
+        for i, (name, (cam, w, h)) in enumerate(sorted(cameras.items()), 1):
+            con.execute("INSERT OR IGNORE INTO cameras VALUES (?, ?, ?)", (cam, w, h))
+            con.execute("INSERT INTO images VALUES (?, ?, ?)", (i, name, cam))
+    for name, (_, w, h) in cameras.items():
+        _blank(tmp_path / "images" / name, w, h)
+    conf = {"features": {"camera_mode": mode}}
+    names = sorted(cameras)
+    return Reference(tmp_path, tmp_path / "sfm", db, conf, names, names, None, [])  # type: ignore[arg-type]
+
+
+def _blank(path: Path, w: int, h: int) -> None:
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.new("RGB", (w, h)).save(path)
+
+
+def test_per_folder_plans_leave_out_the_photos_the_reference_holds(tmp_path: Path) -> None:
+    """Photos of the reference's database (ones its mapping left out) keep their camera
+    and count in no size check: a photo of another size added beside one is taken."""
+    ref = _fake_reference(
+        tmp_path,
+        "per_folder",
+        {"a/1.jpg": (1, 40, 30), "a/2.jpg": (1, 40, 30), "b/1.jpg": (2, 40, 30)}
+        | {"sc/A.jpg": (3, 30, 40)},
+    )
+    images = tmp_path / "images"
+    for name, (w, h) in {
+        "a/3.jpg": (40, 30),
+        "a/odd.jpg": (20, 10),
+        "sc/small.jpg": (20, 10),
+    }.items():
+        _blank(images / name, w, h)
+    _blank(images / "c/1.jpg", 40, 30)
+    new = ["a/3.jpg", "a/odd.jpg", "c/1.jpg", "sc/A.jpg", "sc/small.jpg"]
+    plan = camera_plan(ref, images, new)
+    assert plan == CameraPlan(
+        "per_folder", {1: ["a/3.jpg"]}, ["a/odd.jpg", "c/1.jpg", "sc/small.jpg"]
+    )
+    # the photos of one sub-folder that share no camera get one: of one size only
+    _blank(images / "c/2.jpg", 20, 10)
+    with pytest.raises(ExtendError, match="folder 'c' have 2 sizes"):
+        camera_plan(ref, images, [*new, "c/2.jpg"])
+
+
+def test_single_plans_share_the_references_one_camera_only(tmp_path: Path) -> None:
+    """A reference that is itself an extension holds the camera of an odd photo it added:
+    a later photo of that size gets a camera of its own, as every odd photo does."""
+    sizes = {f"{i}.jpg": (1, 40, 30) for i in range(3)} | {"odd1.jpg": (2, 20, 10)}
+    ref = _fake_reference(tmp_path, "single", sizes)
+    images = tmp_path / "images"
+    _blank(images / "3.jpg", 40, 30)
+    _blank(images / "odd2.jpg", 20, 10)
+    plan = camera_plan(ref, images, ["3.jpg", "odd2.jpg"])
+    assert plan == CameraPlan("single", {1: ["3.jpg"]}, ["odd2.jpg"])
+    assert plan.key() == [1, ["3.jpg"]]

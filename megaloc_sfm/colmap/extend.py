@@ -36,7 +36,7 @@ from .checks import writable_folder
 from .descriptors_stage import descriptors_stage, stage_weights
 from .extend_bridge import HOPS, ROUNDS
 from .extend_bridge import bridge as bridge_photos
-from .extend_cameras import CameraPlan, camera_plan, check_folder_cameras
+from .extend_cameras import CameraPlan, camera_plan
 from .extend_database import copy_database, keep_reference_matches
 from .extend_reference import (
     CONFIG_NAME,
@@ -175,7 +175,6 @@ def _check(
         )
     check_images_present(ref, images)
     features.check_decodable(images, new)
-    check_folder_cameras(ref, images, new)
     names = sorted(set(ref.names) | set(new))
     run = Runner(outputs, overwrite)
     if run.state.writer() not in (None, COMMAND) and not overwrite:

@@ -136,7 +136,9 @@ def bridge(
     ``rec`` (a continued model of ``database``'s images) lacks, added where they can be
     (see the module's docstring); ``mapping`` the mapping settings, ``work`` a scratch
     folder (removed)."""
-    inc = mapper_options("incremental", mapping["num_threads"], mapping.get("incremental"))
+    inc = mapper_options(
+        "incremental", mapping["num_threads"], mapping.get("incremental"), mapping["seed"]
+    )
     assert isinstance(inc, pycolmap.IncrementalPipelineOptions)
     with read_only_database(database) as con:
         ids = {str(n): int(i) for n, i in con.execute("SELECT name, image_id FROM images")}
@@ -236,7 +238,7 @@ def _added(
     ]
     scale, rot, shift = similarity_from_poses(*poses[0], *poses[1])
     moved_by, turned_by = disagreement(scale, rot, shift, *poses[0], *poses[1])
-    if moved_by > MAX_SHIFT or turned_by > MAX_TURN:
+    if scale <= 0.0 or moved_by > MAX_SHIFT or turned_by > MAX_TURN:  # (<= 0: mirrored)
         logger.info(
             "bridge: the small model disagrees with the continued one (cameras %.1f%% of "
             "their spread and %.1f deg apart): not used",

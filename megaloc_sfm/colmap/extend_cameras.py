@@ -67,9 +67,12 @@ def camera_plan(ref: Reference, images: Path, new: Sequence[str]) -> CameraPlan 
     """The cameras of the reference the new photos share, in its camera mode ``single``
     or ``per_folder``; None for the other modes (pycolmap gives every photo its own).
 
-    A group's camera (:func:`camera_group`) of a size is the one most of the reference's
-    images of that group and size have; new photos of a size the group has no camera of
-    get new ones, with a warning when the group is the reference's.
+    ``single``: the camera most of the reference's images have, for the photos of its size.
+    ``per_folder``: a sub-folder's camera of a size is the one most of the reference's
+    images of that sub-folder and size have. The other photos get new cameras, with a
+    warning when their sub-folder is the reference's; ExtendError (before anything is
+    written) when those of one sub-folder are of several sizes, which pycolmap's
+    ``per_folder`` would give one camera.
     """
     from .features import camera_group, image_size
 
@@ -80,6 +83,9 @@ def camera_plan(ref: Reference, images: Path, new: Sequence[str]) -> CameraPlan 
     for name, (camera, w, h) in database_cameras(ref.database).items():
         counts.setdefault((camera_group(name, mode), w, h), Counter())[camera] += 1
     cameras = {k: c.most_common(1)[0][0] for k, c in counts.items()}
+    if mode == "single" and counts:  # its one camera, not those of odd photos added since
+        main = max(counts, key=lambda k: (sum(counts[k].values()), k))
+        cameras = {main: cameras[main]}
     groups = {g for g, _, _ in cameras}
     known = set(ref.names)  # the others have their camera
     shared: dict[int, list[str]] = {}
@@ -96,6 +102,8 @@ def camera_plan(ref: Reference, images: Path, new: Sequence[str]) -> CameraPlan 
             rest.append(n)
             if group in groups:
                 odd.append(n)
+    if mode == "per_folder":
+        _check_new_folders(images, rest)
     if odd:
         where = "the reference's camera" if mode == "single" else "their sub-folder's camera"
         gets = "a camera each" if mode == "single" else "a new camera per sub-folder"
@@ -109,18 +117,17 @@ def camera_plan(ref: Reference, images: Path, new: Sequence[str]) -> CameraPlan 
     return CameraPlan(mode, shared, rest)
 
 
-def check_folder_cameras(ref: Reference, images: Path, new: Sequence[str]) -> None:
-    """Camera mode ``per_folder`` shares a camera per sub-folder: refuse new photos of
-    several sizes in one, before anything is written."""
+def _check_new_folders(images: Path, rest: Sequence[str]) -> None:
+    """Refuse new photos of several sizes in one sub-folder among ``rest`` (those that
+    share no camera of the reference): pycolmap's ``per_folder`` gives them one."""
     from .features import FeatureError, check_shared_sizes
 
-    if str(ref.conf["features"]["camera_mode"]).lower() != "per_folder":
-        return
     try:
-        check_shared_sizes(images, new, "per_folder")
+        check_shared_sizes(images, rest, "per_folder")
     except FeatureError as err:
         raise ExtendError(
-            f"{str(err).split('; use --camera-mode')[0]}; the reference's camera mode "
-            "per_folder gives the new photos of each sub-folder one camera: put photos of "
-            "other sizes in sub-folders of their own"
+            f"{str(err).split('; use --camera-mode')[0]} among the new photos that share "
+            "none of the reference's cameras; the reference's camera mode per_folder gives "
+            "those of each sub-folder one new camera: put photos of other sizes in "
+            "sub-folders of their own"
         ) from None
