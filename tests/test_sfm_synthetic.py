@@ -81,3 +81,34 @@ def test_read_model_errors_name_the_folder(tmp_path: Path) -> None:
 
     with pytest.raises(UserError, match=str(tmp_path)):
         reconstruction.read_model(tmp_path)
+
+
+def test_mapping_runs_again_when_the_largest_model_holds_under_half(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """pycolmap's seeded multi-threaded mapper still varies from run to run: a run whose
+    largest model holds under half the images is followed by one with the next seed (the
+    first run here is held to 2 of the 8 views, too few for a model)."""
+    gt = synthetic(tmp_path / "database.db", frames=8)
+    two = sorted(im.name for im in gt.images.values())[:2]
+    conf = merge_conf(reconstruction.default_conf, {"num_threads": int(PYCOLMAP_THREADS)})
+    real = reconstruction.run_mapping
+    seeds: list[int] = []
+
+    def first_short(c, *args, **kwargs):  # type: ignore[no-untyped-def]
+        seeds.append(c["seed"])
+        held = {**c, "incremental": {"image_names": two}} if len(seeds) == 1 else c
+        return real(held, *args, **kwargs)
+
+    monkeypatch.setattr(reconstruction, "run_mapping", first_short)
+    db, work = tmp_path / "database.db", tmp_path / "w"
+    models, attempts = reconstruction.map_with_retries(conf, db, tmp_path, work, 8)
+    assert (attempts, seeds, reconstruction.largest(models)) == (2, [0, 1], 8)
+    seeds.clear()
+    models, attempts = reconstruction.map_with_retries(
+        {**conf, "retries": 0}, db, tmp_path, work, 8
+    )
+    assert (attempts, reconstruction.largest(models)) == (1, 0)  # (2 views: no model)
+    monkeypatch.undo()
+    models, attempts = reconstruction.map_with_retries(conf, db, tmp_path, work, 8)
+    assert (attempts, reconstruction.largest(models)) == (1, 8)  # no retry needed

@@ -22,6 +22,10 @@ default_conf: dict[str, Any] = {
     "seed": 0,  # pycolmap random seed (-1: random)
     "incremental": {},  # any pycolmap.IncrementalPipelineOptions key
     "global": {},  # any pycolmap.GlobalPipelineOptions key
+    # map again (the next seed) when the largest model holds under half the images, as
+    # many times at most, keeping the run whose largest model holds the most (pycolmap's
+    # multi-threaded mapper, seeded, still varies: 2 of 10 bundled photos in 2 of ~15 runs)
+    "retries": 1,
 }
 
 
@@ -60,6 +64,40 @@ def run_mapping(
     else:
         models = pycolmap.global_mapping(database, image_dir, work_dir, opts)
     return dict(models)
+
+
+def largest(models: Mapping[int, pycolmap.Reconstruction]) -> int:
+    """The registered images of the largest of ``models`` (0 for none)."""
+    return max((int(m.num_reg_images()) for m in models.values()), default=0)
+
+
+def map_with_retries(
+    conf: Mapping[str, Any], database: Path, image_dir: Path, work_dir: Path, num_images: int
+) -> tuple[dict[int, pycolmap.Reconstruction], int]:
+    """``(models, attempts)``: :func:`run_mapping`, run again up to ``conf["retries"]``
+    times (the next seed each time) while its largest model holds under half of the
+    ``num_images``; the run whose largest model holds the most is kept (the first of
+    equals)."""
+    import shutil
+
+    best = run_mapping(conf, database, image_dir, work_dir)
+    attempts = 1
+    seed = int(conf["seed"])
+    while 2 * largest(best) < num_images and attempts <= int(conf.get("retries", 0)):
+        logger.warning(
+            "mapping registered %d of %d images: mapping again (%d of %d)",
+            largest(best),
+            num_images,
+            attempts,
+            int(conf["retries"]),
+        )
+        shutil.rmtree(work_dir, ignore_errors=True)
+        again = {**conf, "seed": seed + attempts if seed >= 0 else seed}
+        models = run_mapping(again, database, image_dir, work_dir)
+        attempts += 1
+        if largest(models) > largest(best):
+            best = models
+    return best, attempts
 
 
 def save_models(models: Mapping[int, pycolmap.Reconstruction], sfm_dir: Path) -> list[int]:

@@ -352,10 +352,12 @@ def _stages(
 
     def make_models() -> dict[str, Any]:
         shutil.rmtree(work, ignore_errors=True)  # what an interrupted run left
-        models = reconstruction.run_mapping(conf["mapping"], database, images, work)
+        models, attempts = reconstruction.map_with_retries(
+            conf["mapping"], database, images, work, len(names)
+        )
         counts = reconstruction.save_models(models, sfm_dir)  # none: stale files removed
         shutil.rmtree(work, ignore_errors=True)
-        return {"models": counts}
+        return {"models": counts, "attempts": attempts}
 
     map_info = run.stage("mapping", map_key, [sfm_dir], log.wrap(make_models), owns=[sfm_dir, work])
     return finish(conf, run, names, outputs, pair_info, match_info, map_info)

@@ -128,6 +128,7 @@ def check_conf(conf: Mapping[str, Any]) -> None:
         )
     threads = integer(mp["num_threads"], "mapping.num_threads", -1, " (-1: all cores)")
     seed = integer(mp["seed"], "mapping.seed", -1, " (-1: random)")
+    integer(mp["retries"], "mapping.retries", 0)
     for name in MAPPERS:  # both are checked for names and types, the one in use by pycolmap too
         opts = mapper_options(name, threads, mp[name], seed)
         if name == mp["mapper"]:

@@ -39,6 +39,7 @@ def finish(
         **({"pairs_file": conf["pairs_file"]} if conf["retrieval"] == "file" else {}),
         "mapper": conf["mapping"]["mapper"],
         "models": map_info.get("models", []),
+        "mapping_attempts": map_info.get("attempts", 1),
         "pairs": {
             "listed": pair_info.get("pairs"),
             "matched": match_info.get("matched"),
