@@ -27,5 +27,6 @@ mapping:
   seed: 0
   incremental: {}           # pycolmap.IncrementalPipelineOptions, e.g. {mapper: {init_min_num_inliers: 100}}
   global: {}                # pycolmap.GlobalPipelineOptions
+  retries: 1                # map again (next seed) when the largest model holds under half
 min_registered: 2           # fewer registered images -> exit status 1 (--min-registered)
 check_disk_space: true      # refuse SIFT when the disk cannot hold the database's estimate
