@@ -11,7 +11,10 @@ photos was never triangulated, since only one of them saw it. The bridge:
 2. maps the photos and their neighbourhood from scratch with pycolmap's global mapper;
 3. moves that small model into the continued model's frame: the rotation that agrees best
    with the neighbourhood's camera orientations, then the scale and shift that put their
-   centres nearest to where they are (least squares; :func:`similarity_from_poses`);
+   centres nearest to where they are (least squares; :func:`similarity_from_poses`). It
+   is not used when it is mirrored, or when its neighbourhood's cameras then lie over
+   :data:`MAX_SHIFT` of their spread or :data:`MAX_TURN` degrees from the continued
+   model's (:func:`disagreement`);
 4. adds the photos with those poses to the continued model, then refines them in three
    rounds of triangulation (pycolmap's point triangulator, which moves no pose), bundle
    adjustment of their poses, their own cameras and the points (every other pose and
@@ -61,12 +64,12 @@ def neighbourhood(
     for a, b in pairs:
         edges.setdefault(a, set()).add(b)
         edges.setdefault(b, set()).add(a)
-    seen = set(todo)
-    front = set(seen)
+    start = set(todo)
+    seen, front = set(start), set(start)
     for _ in range(hops):
         front = {n for i in front for n in edges.get(i, ())} - seen
         seen |= front
-    return (seen - set(todo)) & set(registered)
+    return (seen - start) & set(registered)
 
 
 def similarity_from_poses(
