@@ -44,7 +44,6 @@ HOPS = 2  # how far (verified pairs) the neighbourhood reaches
 ROUNDS = 3  # of triangulation, bundle adjustment and filtering
 MAX_SHIFT = 0.25  # the small model is used when its cameras agree with the continued
 MAX_TURN = 10.0  # model's within 25% of their spread and 10 degrees
-PAIR_ID_BASE = 2147483647  # COLMAP's pair id: id1 * base + id2
 
 
 class _Files(NamedTuple):
@@ -124,7 +123,8 @@ def verified_pairs(database: Path, min_matches: int) -> list[tuple[int, int]]:
         rows = con.execute(
             "SELECT pair_id FROM two_view_geometries WHERE rows >= ?", (max(1, min_matches),)
         ).fetchall()
-    return [(int(p) // PAIR_ID_BASE, int(p) % PAIR_ID_BASE) for (p,) in rows]
+    pairs = [pycolmap.pair_id_to_image_pair(int(p)) for (p,) in rows]
+    return [(int(a), int(b)) for a, b in pairs]
 
 
 def bridge(

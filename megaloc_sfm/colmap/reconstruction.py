@@ -78,18 +78,16 @@ def map_with_retries(
     times (the next seed each time) while its largest model holds under half of the
     ``num_images``; the run whose largest model holds the most is kept (the first of
     equals)."""
-    import shutil
-
     best = run_mapping(conf, database, image_dir, work_dir)
     attempts = 1
-    seed = int(conf["seed"])
-    while 2 * largest(best) < num_images and attempts <= int(conf.get("retries", 0)):
+    seed, retries = int(conf["seed"]), int(conf.get("retries", 0))
+    while 2 * largest(best) < num_images and attempts <= retries:
         logger.warning(
             "mapping registered %d of %d images: mapping again (%d of %d)",
             largest(best),
             num_images,
             attempts,
-            int(conf["retries"]),
+            retries,
         )
         shutil.rmtree(work_dir, ignore_errors=True)
         again = {**conf, "seed": seed + attempts if seed >= 0 else seed}
