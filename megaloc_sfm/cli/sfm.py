@@ -57,10 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-image-size", type=int, default=None, help="SIFT long side, px")
     p.add_argument(
         "--camera-mode",
-        choices=["auto", "single", "per_folder", "per_image"],
+        choices=["auto", "single", "per_folder", "per_image", "exif"],
         default=None,
-        help="single: one shared camera; per_folder; per_image; auto: pycolmap's default (one "
-        "camera per image, as per_image; use single or per_folder for photos of one camera)",
+        help="single: one shared camera; per_folder; per_image; exif: one camera per EXIF "
+        "camera, focal length and size (walks need it); auto: pycolmap's default (one camera "
+        "per image, as per_image)",
     )
     p.add_argument("--mapper", choices=["incremental", "global"], default=None)
     p.add_argument("--min-registered", type=int, default=None, help="fail below this many images")

@@ -5,6 +5,8 @@ mode has its own photos share them.
   camera each.
 - ``per_folder``: the photos of a sub-folder the reference has share that sub-folder's
   camera (of their size); the photos of new sub-folders get a camera per sub-folder.
+- ``exif``: the photos of an EXIF camera (focal length and size) the reference has share
+  its camera; the others share new ones by EXIF camera, or get one each without EXIF.
 - ``per_image`` and ``auto``: every new photo gets a camera of its own, as pycolmap gives.
 
 Photos the reference's database holds already (ones its mapping left out) keep theirs.
@@ -20,24 +22,26 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from .checks import read_only_database
+from .exif_cameras import exif_key, largest_exif_group
 from .extend_reference import ExtendError, Reference
 
 logger = logging.getLogger(__name__)
 
-SHARING_MODES = ("single", "per_folder")
+SHARING_MODES = ("single", "per_folder", "exif")
 
 
 class CameraPlan(NamedTuple):
-    """Which of the reference's cameras the new photos share (camera modes ``single`` and
-    ``per_folder``)."""
+    """Which of the reference's cameras the new photos share (camera modes ``single``,
+    ``per_folder`` and ``exif``)."""
 
-    mode: str  # the reference's camera mode: single or per_folder
+    mode: str  # the reference's camera mode: single, per_folder or exif
     shared: dict[int, list[str]]  # a camera of the reference -> the new photos that share it
     rest: list[str]  # the new photos that get cameras of their own (see :attr:`rest_mode`)
 
     @property
     def rest_mode(self) -> str:
-        """How the others get cameras: one each (``single``), one per sub-folder."""
+        """How the others get cameras: one each (``single``), one per sub-folder or EXIF
+        camera."""
         return "per_image" if self.mode == "single" else self.mode
 
     def key(self) -> list[Any]:
@@ -64,29 +68,32 @@ def database_cameras(path: Path) -> dict[str, tuple[int, int, int]]:
 
 
 def camera_plan(ref: Reference, images: Path, new: Sequence[str]) -> CameraPlan | None:
-    """The cameras of the reference the new photos share, in its camera mode ``single``
-    or ``per_folder``; None for the other modes (pycolmap gives every photo its own).
+    """The cameras of the reference the new photos share, in its camera mode ``single``,
+    ``per_folder`` or ``exif``; None for the other modes (pycolmap gives every photo its
+    own).
 
     ``single``: the camera most of the reference's images have, for the photos of its size.
     ``per_folder``: a sub-folder's camera of a size is the one most of the reference's
-    images of that sub-folder and size have. The other photos get new cameras, with a
-    warning when their sub-folder is the reference's; ExtendError (before anything is
-    written) when those of one sub-folder are of several sizes, which pycolmap's
-    ``per_folder`` would give one camera.
+    images of that sub-folder and size have. ``exif``: an EXIF camera's (with its focal
+    length and size) is the one most of the reference's photos of it have. The other
+    photos get new cameras, with a warning when their sub-folder is the reference's;
+    ExtendError (before anything is written) when those of one sub-folder are of several
+    sizes, which pycolmap's ``per_folder`` would give one camera.
     """
-    from .features import camera_group, image_size
-
     mode = str(ref.conf["features"]["camera_mode"]).lower()
     if mode not in SHARING_MODES:
+        _warn_unshared(ref, images, mode)
         return None
-    counts: dict[tuple[str, int, int], Counter[int]] = {}
+    counts: dict[tuple[Any, ...], Counter[int]] = {}
     for name, (camera, w, h) in database_cameras(ref.database).items():
-        counts.setdefault((camera_group(name, mode), w, h), Counter())[camera] += 1
+        key = _key(images, name, mode, (w, h))
+        if key is not None:
+            counts.setdefault(key, Counter())[camera] += 1
     cameras = {k: c.most_common(1)[0][0] for k, c in counts.items()}
     if mode == "single" and counts:  # its one camera, not those of odd photos added since
         main = max(counts, key=lambda k: (sum(counts[k].values()), k))
         cameras = {main: cameras[main]}
-    groups = {g for g, _, _ in cameras}
+    groups = {k[0] for k in cameras} if mode != "exif" else set()
     known = set(ref.names)  # the others have their camera
     shared: dict[int, list[str]] = {}
     rest: list[str] = []
@@ -94,13 +101,13 @@ def camera_plan(ref: Reference, images: Path, new: Sequence[str]) -> CameraPlan 
     for n in new:
         if n in known:
             continue
-        group = camera_group(n, mode)
-        found = cameras.get((group, *image_size(images / n)))
+        key = _key(images, n, mode)
+        found = cameras.get(key) if key is not None else None
         if found is not None:
             shared.setdefault(found, []).append(n)
         else:
             rest.append(n)
-            if group in groups:
+            if key is not None and key[0] in groups:
                 odd.append(n)
     if mode == "per_folder":
         _check_new_folders(images, rest)
@@ -115,6 +122,35 @@ def camera_plan(ref: Reference, images: Path, new: Sequence[str]) -> CameraPlan 
             gets,
         )
     return CameraPlan(mode, shared, rest)
+
+
+def _key(
+    images: Path, name: str, mode: str, size: tuple[int, int] | None = None
+) -> tuple[Any, ...] | None:
+    """What the photos that share a camera in ``mode`` have in common: ``(group, width,
+    height)`` in modes single and per_folder (``size`` if known, else read), the EXIF
+    camera in mode exif (None without one; :func:`.exif_cameras.exif_key`)."""
+    from .features import camera_group, image_size
+
+    if mode == "exif":
+        path = images / name
+        return exif_key(path) if path.is_file() else None
+    return (camera_group(name, mode), *(size or image_size(images / name)))
+
+
+def _warn_unshared(ref: Reference, images: Path, mode: str) -> None:
+    """Warn when the reference gives a camera each to photos of one EXIF camera: along a
+    walk, their focal lengths drift, and photos added past its end with them."""
+    many = largest_exif_group(images, ref.names)
+    if many >= 3:
+        logger.warning(
+            "the reference gives each photo a camera of its own (camera mode %s), though %d "
+            "of its photos come from one EXIF camera: photos added past the end of a walk "
+            "drift in scale with their focal lengths; a reference built with --camera-mode "
+            "exif shares one camera among them",
+            mode,
+            many,
+        )
 
 
 def _check_new_folders(images: Path, rest: Sequence[str]) -> None:

@@ -17,13 +17,15 @@ import pycolmap
 from ..config import ConfigError
 from ..errors import UserError
 from ..io.space import check_free_space
+from .exif_cameras import import_by_exif, largest_exif_group
 from .options import camera_mode, extraction_options, matching_options, reader_options
 
 logger = logging.getLogger(__name__)
 
 default_conf: dict[str, Any] = {
     "max_image_size": 1600,  # long side SIFT sees, px (-1: full size)
-    # single | per_folder | per_image | auto (pycolmap's default: one camera per image)
+    # single | per_folder | per_image | auto (pycolmap's default: one camera per image) |
+    # exif (one camera per EXIF camera, zoom and size; per image without EXIF focal length)
     "camera_mode": "auto",
     "camera_model": "SIMPLE_RADIAL",
     "device": "auto",  # auto | cpu | cuda
@@ -144,7 +146,8 @@ def extract_database(
 
     Images already in the database keep their features (pycolmap skips them),
     so the caller deletes a stale database first. Cameras follow
-    ``conf["camera_mode"]``: ``single`` shares one set of intrinsics.
+    ``conf["camera_mode"]``: ``single`` shares one set of intrinsics, ``exif`` one per
+    camera that took the photos (:mod:`.exif_cameras`).
 
     The images are registered in name order before any SIFT runs, so image ids
     follow ``names`` whatever the thread count (pycolmap's extraction alone numbers
@@ -163,7 +166,24 @@ def extract_database(
     mode = camera_mode(conf["camera_mode"])
     with pycolmap.Database.open(database):
         pass  # creates the file and its tables if missing
-    pycolmap.import_images(database, image_dir, mode, image_names=list(names), options=reader)
+    if str(conf["camera_mode"]).lower() == "auto" and len(names) >= 3:
+        many = largest_exif_group(image_dir, names)
+        if 2 * many >= len(names):
+            logger.info(
+                "%d of the %d images come from one EXIF camera, and camera mode auto gives "
+                "each a camera of its own: --camera-mode exif shares one (walks need it)",
+                many,
+                len(names),
+            )
+    if str(conf["camera_mode"]).lower() == "exif":
+
+        def reader_for(camera: int | None) -> pycolmap.ImageReaderOptions:
+            more = {} if camera is None else {"existing_camera_id": camera}
+            return reader_options(conf["camera_model"], {**(conf["reader"] or {}), **more})
+
+        import_by_exif(database, image_dir, names, reader_for)
+    else:
+        pycolmap.import_images(database, image_dir, mode, image_names=list(names), options=reader)
     pycolmap.extract_features(
         database,
         image_dir,

@@ -162,11 +162,13 @@ CAMERA_MODES = {
     "single": pycolmap.CameraMode.SINGLE,
     "per_folder": pycolmap.CameraMode.PER_FOLDER,
     "per_image": pycolmap.CameraMode.PER_IMAGE,
+    "exif": pycolmap.CameraMode.PER_IMAGE,  # then shared by EXIF camera (.exif_cameras)
 }
 
 
 def camera_mode(name: str) -> pycolmap.CameraMode:
-    """``single`` (one shared camera), ``per_folder``, ``per_image`` or ``auto``."""
+    """pycolmap's mode for ``single`` (one shared camera), ``per_folder``, ``per_image``,
+    ``auto`` or ``exif`` (imported per image, then shared: :mod:`.exif_cameras`)."""
     try:
         return CAMERA_MODES[str(name).lower()]
     except KeyError:

@@ -10,7 +10,7 @@ descriptors:
 pairs: {}                   # overrides of megaloc_sfm.pairs' conf, e.g. {min_score: 0.3}
 features:
   max_image_size: 1600      # SIFT long side in px (--max-image-size)
-  camera_mode: auto         # single (one shared camera) | per_folder | per_image | auto
+  camera_mode: auto         # single (one shared camera) | per_folder | per_image | auto | exif
   camera_model: SIMPLE_RADIAL
   device: auto              # auto | cpu | cuda
   num_threads: -1
