@@ -36,18 +36,13 @@ MODES = ("auto", "exif")
 
 
 def gps_metres(path: Path) -> np.ndarray | None:
-    """``[east, north]`` (m, local flat Earth) of a photo's EXIF GPS, or None."""
-    from PIL import Image
+    """``[east, north]`` (m, local flat Earth about Lund) of a photo's EXIF GPS, or None."""
+    from megaloc_sfm.io.exif import read_gps
 
-    with Image.open(path) as im:
-        gps = im.getexif().get_ifd(0x8825)
-    if 2 not in gps or 4 not in gps:
+    got = read_gps(path)
+    if got is None:
         return None
-
-    def degrees(v: Any) -> float:
-        return float(v[0]) + float(v[1]) / 60 + float(v[2]) / 3600
-
-    lat, lon = np.radians(degrees(gps[2])), np.radians(degrees(gps[4]))
+    lat, lon = np.radians(got[0]), np.radians(got[1])
     return np.array([lon * np.cos(np.radians(55.7)), lat]) * 6_371_000.0
 
 

@@ -13,11 +13,12 @@ from conftest import DATA, copy_images
 from PIL import Image
 
 from megaloc_sfm.colmap import features
-from megaloc_sfm.colmap.exif_cameras import FOCAL, exif_key
+from megaloc_sfm.colmap.exif_cameras import exif_key
 from megaloc_sfm.config import merge_conf
 
 LUND = DATA / "lund" / "images"
 SACRE = sorted((DATA / "sacre_coeur").rglob("*.jpg"))
+FOCAL = 0x920A  # EXIF FocalLength
 
 
 def _resaved(src: Path, dst: Path, focal: float | None = None, size: int | None = None) -> Path:

@@ -24,43 +24,17 @@ from typing import Any
 
 logger = logging.getLogger(__name__)
 
-# EXIF tags: in the main directory, then in the Exif sub-directory
-MAKE, MODEL, EXIF_IFD = 0x010F, 0x0110, 0x8769
-FOCAL, FOCAL_35MM, DIGITAL_ZOOM, LENS_MODEL = 0x920A, 0xA405, 0xA404, 0xA434
-
-
-def _text(value: Any) -> str:
-    return str(value).strip("\x00 ").strip() if value is not None else ""
-
-
-def _number(value: Any) -> float | None:
-    try:
-        return round(float(value), 4) if value is not None else None
-    except (TypeError, ValueError, ZeroDivisionError):
-        return None
-
 
 def exif_key(path: Path) -> tuple[Any, ...] | None:
-    """What the photos that share a camera in mode ``exif`` have in common: ``(make,
-    model, lens, focal length, 35 mm focal length, digital zoom, width, height)`` of the
-    image ``path``; None when its EXIF gives no focal length (or cannot be read)."""
-    from PIL import UnidentifiedImageError
-
-    from ..io.pixels import open_header
+    """What the photos that share a camera in mode ``exif`` have in common (see
+    :func:`..io.exif.read_camera_key`) for the image ``path``; None when its EXIF gives no
+    focal length, or it cannot be read (pycolmap then reports it, or gives it a camera)."""
+    from ..io.exif import ExifReadError, read_camera_key
 
     try:
-        with open_header(path) as im:
-            size = im.size
-            exif = im.getexif()
-            sub = exif.get_ifd(EXIF_IFD)
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+        return read_camera_key(path)
+    except (ExifReadError, ValueError, SyntaxError):  # (Pillow's, for a broken header)
         return None
-    focal, focal_35 = _number(sub.get(FOCAL)), _number(sub.get(FOCAL_35MM))
-    if not focal and not focal_35:
-        return None
-    zoom = _number(sub.get(DIGITAL_ZOOM)) or 1.0  # 0 means "not used"
-    names = (_text(exif.get(MAKE)), _text(exif.get(MODEL)), _text(sub.get(LENS_MODEL)))
-    return (*names, focal, focal_35, zoom, *size)
 
 
 def largest_exif_group(image_dir: Path, names: Sequence[str]) -> int:

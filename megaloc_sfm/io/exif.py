@@ -1,4 +1,4 @@
-"""What EXIF tells about a photo: GPS position and focal length in pixels.
+"""What EXIF tells about a photo: GPS position, focal length in pixels, and the camera.
 
 Read with Pillow. Every reader returns ``None`` when the tag is missing or
 unusable (a file without EXIF is normal, not an error); a file that cannot be
@@ -27,6 +27,7 @@ _FOCAL_PLANE_XRES = 0xA20E
 _FOCAL_PLANE_UNIT = 0xA210
 _EXIF_WIDTH = 0xA002
 _EXIF_HEIGHT = 0xA003
+_MAKE, _MODEL, _LENS_MODEL, _DIGITAL_ZOOM = 0x010F, 0x0110, 0xA434, 0xA404
 # FocalPlaneResolutionUnit -> millimetres per unit (2 = inch is the EXIF default)
 _UNIT_MM = {1: 25.4, 2: 25.4, 3: 10.0, 4: 1.0, 5: 1e-3}
 # the diagonal-free convention used by OpenSfM and COLMAP: a 35 mm frame is 36 mm wide
@@ -172,3 +173,21 @@ def read_focal_px(
     with contextlib.suppress(KeyError, ValueError, TypeError):
         tags.update(exif.get_ifd(_EXIF_IFD))
     return focal_px_from_tags(tags, width, height, sensor_width_mm)
+
+
+def read_camera_key(path: str | Path) -> tuple[Any, ...] | None:
+    """What the photos one camera took at one zoom have in common: ``(make, model, lens,
+    focal length in mm, 35 mm focal length, digital zoom, width, height)`` of ``path``
+    (the stored size, the orientation tag ignored, as pycolmap reads the pixels); None
+    when its EXIF gives no focal length."""
+    exif, size = _exif(path)
+    sub: dict[int, Any] = {}
+    with contextlib.suppress(KeyError, ValueError, TypeError):
+        sub = dict(exif.get_ifd(_EXIF_IFD))
+    focal, focal_35 = _float(sub.get(_FOCAL_LENGTH)), _float(sub.get(_FOCAL_35MM))
+    if not focal and not focal_35:
+        return None
+    zoom = _float(sub.get(_DIGITAL_ZOOM)) or 1.0  # 0 means "not used"
+    names = (_ref(exif.get(_MAKE)), _ref(exif.get(_MODEL)), _ref(sub.get(_LENS_MODEL)))
+    numbers = tuple(None if v is None else round(v, 4) for v in (focal, focal_35, zoom))
+    return (*names, *numbers, *size)
