@@ -114,13 +114,13 @@ def run_mode(
         "registered": len(got),
         "by_mapper": len(got) - len(bridged),
         "bridged": len(bridged),
-        "focal_ref_first": f_ref[names[0]],
-        "focal_ref_last": f_ref[names[first - 1]],
+        "focal_ref_first": f_ref.get(names[0]),  # (None: not registered)
+        "focal_ref_last": f_ref.get(names[first - 1]),
         "focal_last_added": f_ext[got[-1]] if got else None,
         "error": errors(ext / "sfm", scratch / "sfm", added) if got else None,
         "extend_s": res["extend"]["wall"],
     }
-    if got:
+    if got and names[first - 1] in f_ref and names[0] in f_ref:
         end, last = names[first - 1], got[-1]
         out["last_added"] = last
         out["length"] = walk_length(centres(ext / "sfm"), names[0], end, last)
@@ -169,7 +169,7 @@ def main() -> int:
     for mode, r in results.items():
         err = r["error"] or {}
         line = f"{mode:<6}{r['registered']:>7}/{r['added']:<3}{r['by_mapper']:>8}{r['bridged']:>8}"
-        line += f"{r['focal_ref_first']:>8.0f}-{r['focal_ref_last']:<7.0f}"
+        line += f"{r['focal_ref_first'] or 0:>8.0f}-{r['focal_ref_last'] or 0:<7.0f}"
         line += f"{r['focal_last_added'] or 0:>12.0f}"
         line += f"{err.get('max', 0):>9.1%}{err.get('median', 0):>8.1%}"
         line += "".join(f"{r.get(k, 0):>{w}.2f}" for k, w in (("length", 8), ("length_scratch", 9)))

@@ -129,6 +129,20 @@ def copy_images(root: Path, sources: Mapping[str, str]) -> Path:
     return root
 
 
+def resaved_copy(src: Path, dst: Path, focal: float | None = None, size: int | None = None) -> Path:
+    """A copy of the photo ``src`` with its EXIF, with another EXIF focal length (mm) or
+    long side (px) if given."""
+    from PIL import Image
+
+    with Image.open(src) as im:
+        exif = im.getexif()
+        if focal is not None:
+            exif.get_ifd(0x8769)[0x920A] = focal  # the Exif directory's FocalLength
+        out = im.resize((size, size * im.height // im.width)) if size else im.copy()
+    out.save(dst, exif=exif)
+    return dst
+
+
 def write_h5(path: Path, descs: dict[str, np.ndarray], half: bool = False) -> Path:
     """Descriptors in hloc's layout: one (nested) group per name, ``global_descriptor`` inside."""
     with h5py.File(path, "a") as f:

@@ -9,8 +9,7 @@ from pathlib import Path
 
 import pycolmap
 import pytest
-from conftest import DATA, copy_images
-from PIL import Image
+from conftest import DATA, copy_images, resaved_copy
 
 from megaloc_sfm.colmap import features
 from megaloc_sfm.colmap.exif_cameras import exif_key
@@ -18,18 +17,6 @@ from megaloc_sfm.config import merge_conf
 
 LUND = DATA / "lund" / "images"
 SACRE = sorted((DATA / "sacre_coeur").rglob("*.jpg"))
-FOCAL = 0x920A  # EXIF FocalLength
-
-
-def _resaved(src: Path, dst: Path, focal: float | None = None, size: int | None = None) -> Path:
-    """A copy of the photo ``src`` with its EXIF, another focal length or long side."""
-    with Image.open(src) as im:
-        exif = im.getexif()
-        if focal is not None:
-            exif.get_ifd(0x8769)[FOCAL] = focal
-        out = im.resize((size, size * im.height // im.width)) if size else im.copy()
-    out.save(dst, exif=exif)
-    return dst
 
 
 def test_the_exif_key_names_the_camera_its_focal_length_and_the_size(tmp_path: Path) -> None:
@@ -37,9 +24,9 @@ def test_the_exif_key_names_the_camera_its_focal_length_and_the_size(tmp_path: P
     assert len(keys) == 1 and None not in keys  # one phone, one zoom, 1024x768
     (key,) = keys
     assert key is not None and key[3] == pytest.approx(4.3) and key[-2:] == (1024, 768)
-    assert exif_key(_resaved(LUND / "01.jpg", tmp_path / "same.jpg")) == key
-    assert exif_key(_resaved(LUND / "01.jpg", tmp_path / "zoom.jpg", focal=8.6)) not in keys
-    assert exif_key(_resaved(LUND / "01.jpg", tmp_path / "small.jpg", size=512)) not in keys
+    assert exif_key(resaved_copy(LUND / "01.jpg", tmp_path / "same.jpg")) == key
+    assert exif_key(resaved_copy(LUND / "01.jpg", tmp_path / "zoom.jpg", focal=8.6)) not in keys
+    assert exif_key(resaved_copy(LUND / "01.jpg", tmp_path / "small.jpg", size=512)) not in keys
     assert [exif_key(p) for p in SACRE] == [None] * len(SACRE)  # no EXIF: a camera each
     (tmp_path / "text.jpg").write_text("not an image")
     assert exif_key(tmp_path / "text.jpg") is None
@@ -71,8 +58,8 @@ def test_photos_of_one_exif_camera_share_a_colmap_camera(tmp_path: Path) -> None
         | {"e3.jpg": "lund/images/03.jpg"}
         | {"b.jpg": str(SACRE[0].relative_to(DATA)), "d.jpg": str(SACRE[1].relative_to(DATA))},
     )
-    _resaved(LUND / "04.jpg", images / "b2.jpg", focal=8.6)
-    _resaved(LUND / "05.jpg", images / "f4.jpg", focal=8.6)
+    resaved_copy(LUND / "04.jpg", images / "b2.jpg", focal=8.6)
+    resaved_copy(LUND / "05.jpg", images / "f4.jpg", focal=8.6)
     names = sorted(p.name for p in images.iterdir())
     cam = _extract(images, tmp_path / "database.db", names)
     assert cam["a1.jpg"] == cam["c2.jpg"] == cam["e3.jpg"]  # the walk
@@ -93,20 +80,46 @@ def test_an_interrupted_import_goes_on_with_the_camera_it_gave(tmp_path: Path) -
 
 
 def test_camera_mode_auto_says_when_the_photos_share_an_exif_camera(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
-    conf = merge_conf(features.default_conf, {"max_image_size": 200, "num_threads": 2})
+    conf = merge_conf(features.default_conf, {})
+    with caplog.at_level(logging.INFO, logger="megaloc_sfm.colmap.features"):
+        features.hint_exif(conf, LUND, ["01.jpg", "02.jpg", "03.jpg", "sub/none.jpg"])
+    assert "3 of the 4 images come from one EXIF camera" in caplog.text  # (a missing one)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="megaloc_sfm.colmap.features"):
+        features.hint_exif(conf, DATA / "sacre_coeur", [p.name for p in SACRE])  # no EXIF
+        features.hint_exif({**conf, "camera_mode": "exif"}, LUND, ["01.jpg", "02.jpg", "03.jpg"])
+    assert caplog.text == ""
+
+
+def test_a_photo_pycolmap_cannot_read_first_in_its_group_is_reported_by_name(
+    tmp_path: Path,
+) -> None:
+    """Its header (and EXIF) reads, its pixels do not: the others still share a camera, and
+    the run stops in one line naming it."""
     images = copy_images(
         tmp_path / "images", {f"{i}.jpg": f"lund/images/0{i}.jpg" for i in (1, 2, 3)}
     )
-    with caplog.at_level(logging.INFO, logger="megaloc_sfm.colmap.features"):
-        features.extract_database(conf, images, tmp_path / "a.db", ["1.jpg", "2.jpg", "3.jpg"])
-    assert "3 of the 3 images come from one EXIF camera" in caplog.text
-    with pycolmap.Database.open(tmp_path / "a.db") as d:
-        assert d.num_cameras() == 3  # auto is left as pycolmap's: a camera each
-    caplog.clear()
-    sacre = {p.name: str(p.relative_to(DATA)) for p in SACRE[:3]}
-    images = copy_images(tmp_path / "sacre", sacre)
-    with caplog.at_level(logging.INFO, logger="megaloc_sfm.colmap.features"):
-        features.extract_database(conf, images, tmp_path / "b.db", sorted(sacre))
-    assert "EXIF camera" not in caplog.text
+    data = (LUND / "04.jpg").read_bytes()
+    (images / "0.jpg").write_bytes(data[: data.index(b"\xff\xda")])  # cut before the pixels
+    assert exif_key(images / "0.jpg") == exif_key(images / "1.jpg")
+    names = ["0.jpg", "1.jpg", "2.jpg", "3.jpg"]
+    conf = merge_conf(
+        features.default_conf, {"camera_mode": "exif", "max_image_size": 200, "num_threads": 2}
+    )
+    with pytest.raises(features.FeatureError, match=r"could not read 1 image\(s\).*0\.jpg"):
+        features.extract_database(conf, images, tmp_path / "database.db", names)
+    with pycolmap.Database.open(tmp_path / "database.db") as d:
+        assert len({im.camera_id for im in d.read_all_images()}) == 1
+
+
+def test_camera_mode_exif_refuses_a_camera_of_the_users(tmp_path: Path) -> None:
+    from megaloc_sfm.colmap.sfm_conf import check_features
+    from megaloc_sfm.config import ConfigError
+
+    conf = merge_conf(features.default_conf, {"camera_mode": "exif"})
+    check_features(conf)
+    with pytest.raises(ConfigError, match=r"features\.reader\.existing_camera_id"):
+        check_features({**conf, "reader": {"existing_camera_id": 1}})
+    check_features({**conf, "camera_mode": "single", "reader": {"existing_camera_id": 1}})

@@ -9,9 +9,8 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-from conftest import DATA, PYCOLMAP_THREADS, copy_images
+from conftest import DATA, PYCOLMAP_THREADS, copy_images, resaved_copy
 from pose_alignment import aligned_errors, model_poses
-from test_exif_cameras import _resaved
 
 from megaloc_sfm.cli import extend as extend_cli
 from megaloc_sfm.cli import sfm as sfm_cli
@@ -57,7 +56,7 @@ def test_a_walk_extended_in_camera_mode_exif_keeps_its_scale(
     assert all(dt < 0.05 and dr < 3.0 for _, (dt, dr) in errors), errors
 
     # a photo of the phone zoomed in gets a camera of its own
-    _resaved(images / "22.jpg", images / "zoomed.jpg", focal=8.6)
+    resaved_copy(images / "22.jpg", images / "zoomed.jpg", focal=8.6)
     plan = camera_plan(read_reference(ref), images, [*added, "zoomed.jpg"])
     assert plan == CameraPlan("exif", {1: added}, ["zoomed.jpg"])
     assert plan.rest_mode == "exif"

@@ -60,8 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["auto", "single", "per_folder", "per_image", "exif"],
         default=None,
         help="single: one shared camera; per_folder; per_image; exif: one camera per EXIF "
-        "camera, focal length and size (walks need it); auto: pycolmap's default (one camera "
-        "per image, as per_image)",
+        "camera, focal length and size (for photos of one camera, walks above all); auto: "
+        "pycolmap's default (one camera per image, as per_image)",
     )
     p.add_argument("--mapper", choices=["incremental", "global"], default=None)
     p.add_argument("--min-registered", type=int, default=None, help="fail below this many images")

@@ -82,10 +82,15 @@ def import_by_exif(
         else:
             mode, options = pycolmap.CameraMode.SINGLE, reader(camera.get(key))
         pycolmap.import_images(database, image_dir, mode, image_names=batch, options=options)
-        if key is not None and key not in camera:
-            with read_only_database(database) as con:
-                row = con.execute("SELECT camera_id FROM images WHERE name = ?", (batch[0],))
-                camera[key] = int(row.fetchone()[0])
+        if key is not None and key not in camera:  # the camera pycolmap gave them, if any
+            with read_only_database(database) as con:  # (a photo it cannot read has none)
+                for n in batch:
+                    row = con.execute("SELECT camera_id FROM images WHERE name = ?", (n,))
+                    found = row.fetchone()
+                    if found is not None:
+                        camera[key] = int(found[0])
+                        break
     many = sum(1 for k in camera if counts[k] > 1)
-    logger.info("camera mode exif: %d camera(s) shared by photos of one EXIF camera", many)
+    if many:
+        logger.info("camera mode exif: %d camera(s) shared by photos of one EXIF camera", many)
     return many

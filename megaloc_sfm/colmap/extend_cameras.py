@@ -36,7 +36,7 @@ class CameraPlan(NamedTuple):
 
     mode: str  # the reference's camera mode: single, per_folder or exif
     shared: dict[int, list[str]]  # a camera of the reference -> the new photos that share it
-    rest: list[str]  # the new photos that get cameras of their own (see :attr:`rest_mode`)
+    rest: list[str]  # the new photos that get new cameras (see :attr:`rest_mode`)
 
     @property
     def rest_mode(self) -> str:
@@ -76,9 +76,10 @@ def camera_plan(ref: Reference, images: Path, new: Sequence[str]) -> CameraPlan 
     ``per_folder``: a sub-folder's camera of a size is the one most of the reference's
     images of that sub-folder and size have. ``exif``: an EXIF camera's (with its focal
     length and size) is the one most of the reference's photos of it have. The other
-    photos get new cameras, with a warning when their sub-folder is the reference's;
-    ExtendError (before anything is written) when those of one sub-folder are of several
-    sizes, which pycolmap's ``per_folder`` would give one camera.
+    photos get new cameras, in modes single and per_folder with a warning when their
+    sub-folder is the reference's; ExtendError (before anything is written) when those of
+    one sub-folder are of several sizes, which pycolmap's ``per_folder`` would give one
+    camera.
     """
     mode = str(ref.conf["features"]["camera_mode"]).lower()
     if mode not in SHARING_MODES:

@@ -166,15 +166,6 @@ def extract_database(
     mode = camera_mode(conf["camera_mode"])
     with pycolmap.Database.open(database):
         pass  # creates the file and its tables if missing
-    if str(conf["camera_mode"]).lower() == "auto" and len(names) >= 3:
-        many = largest_exif_group(image_dir, names)
-        if 2 * many >= len(names):
-            logger.info(
-                "%d of the %d images come from one EXIF camera, and camera mode auto gives "
-                "each a camera of its own: --camera-mode exif shares one (walks need it)",
-                many,
-                len(names),
-            )
     if str(conf["camera_mode"]).lower() == "exif":
 
         def reader_for(camera: int | None) -> pycolmap.ImageReaderOptions:
@@ -209,6 +200,22 @@ def extract_database(
     return database
 
 
+def hint_exif(conf: Mapping[str, Any], image_dir: Path, names: Sequence[str]) -> None:
+    """Say (log) when camera mode auto gives a camera each to images of which half or more
+    come from one EXIF camera (megaloc-sfm's hint: camera mode exif would share one)."""
+    if str(conf["camera_mode"]).lower() != "auto" or len(names) < 3:
+        return
+    many = largest_exif_group(image_dir, names)
+    if 2 * many >= len(names):
+        logger.info(
+            "%d of the %d images come from one EXIF camera, and camera mode auto gives each "
+            "a camera of its own: --camera-mode exif shares one (with a camera each, a "
+            "walk's focal lengths drift, and its scale with them)",
+            many,
+            len(names),
+        )
+
+
 def check_shared_sizes(image_dir: Path, names: Sequence[str], mode: str) -> None:
     """Shared cameras (``single``, ``per_folder``) need images of one size per camera."""
     if mode not in ("single", "per_folder"):
@@ -222,7 +229,7 @@ def check_shared_sizes(image_dir: Path, names: Sequence[str], mode: str) -> None
             where = "the images" if mode == "single" else f"folder {group!r}"
             raise FeatureError(
                 f"camera_mode {mode} shares one camera, but {where} have {len(found)} sizes: "
-                f"{shown}; use --camera-mode per_image or auto"
+                f"{shown}; use --camera-mode exif, per_image or auto"
             )
 
 

@@ -328,6 +328,7 @@ def _stages(
     def make_features() -> dict[str, Any]:
         run.state.forget("matching")  # its matches go with the old database
         pairs = int(pair_info.get("pairs") or 0)
+        features.hint_exif(conf["features"], images, names)
         features.rebuild_database(conf["features"], images, database, names, pairs,
                                   features.max_matches(conf["matching"]),
                                   check_room=bool(conf["check_disk_space"]))  # fmt: skip

@@ -71,6 +71,11 @@ def check_features(f: Mapping[str, Any], where: str = "features", sfm: bool = Tr
             f"option '{where}.camera_model' must be one of {', '.join(known)}; got {model!r}"
         )
     reader = reader_options(model, f["reader"], f"{where}.reader")
+    if str(f["camera_mode"]).lower() == "exif" and int(reader.existing_camera_id) != -1:
+        raise ConfigError(
+            f"option '{where}.reader.existing_camera_id' cannot be set with camera_mode exif, "
+            "which gives the cameras by EXIF camera; leave it out, or use camera_mode single"
+        )
     _camera_params(model, reader.camera_params, f"{where}.reader.camera_params")
     pycolmap_check(reader, f"{where}.reader (camera model {model})")
 
