@@ -2,7 +2,7 @@
 
     python benchmarks/extend_speed.py [--weights PATH | --fill-rule] [--added 5] [--num 5]
                                       [--sequential 3] [--max-image-size 1024] [--threads 2]
-                                      [--json FILE]
+                                      [--camera-mode auto] [--json FILE]
 
 Two cases, each with ``--added`` frames held out of a reference and then added:
 ``inside`` (every 5th frame: photos between mapped ones) and ``end`` (the walk's last
@@ -115,7 +115,13 @@ def near_error(
 
 
 def run_case(
-    held: list[str], names: list[str], tmp: Path, common: list[str], wargs: list[str], size: int
+    held: list[str],
+    names: list[str],
+    tmp: Path,
+    common: list[str],
+    wargs: list[str],
+    size: int,
+    camera_mode: str = "auto",
 ) -> dict[str, Any]:
     """The reference without ``held``, then ``held`` added four ways (see the docstring)."""
     from megaloc_sfm.cli import extend as extend_cli
@@ -128,7 +134,7 @@ def run_case(
         tmp / n for n in ("ref", "again", "scratch", "ext", "no-bridge")
     )
     sfm = ["--images", str(IMAGES), "--mapper", "global", *common, *wargs]
-    sfm += ["--max-image-size", str(size)]
+    sfm += ["--max-image-size", str(size), "--camera-mode", camera_mode]
     res = {}
     res["reference"] = timed(
         sfm_cli.main,
@@ -168,6 +174,7 @@ def main() -> int:
     p.add_argument("--sequential", type=int, default=3, help="temporal neighbours, as pairs too")
     p.add_argument("--max-image-size", type=int, default=1024)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--camera-mode", default="auto", help="megaloc-sfm's (extend follows it)")
     p.add_argument("--json", type=Path, default=None, help="write the figures there")
     args = p.parse_args()
     import pycolmap
@@ -186,13 +193,16 @@ def main() -> int:
             weights = str(write_fill_rule_checkpoint(tmp / "fill.safetensors"))
         wargs = ["--weights", weights] if weights else []
         results = {
-            case: run_case(held, names, tmp / case, common, wargs, args.max_image_size)
+            case: run_case(
+                held, names, tmp / case, common, wargs, args.max_image_size, args.camera_mode
+            )
             for case, held in cases.items()
         }
     machine = platform.processor() or platform.machine()
     print(
         f"\nLund walk ({len(names)} frames), {args.added} held out and added; {machine}, "
-        f"{args.threads} threads, SIFT at {args.max_image_size} px, pycolmap "
+        f"{args.threads} threads, SIFT at {args.max_image_size} px, camera mode "
+        f"{args.camera_mode}, pycolmap "
         f"{pycolmap.__version__}, weights: {'fill-rule' if args.fill_rule else weights or 'hub'}"
     )
     for case, res in results.items():
