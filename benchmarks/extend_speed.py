@@ -60,9 +60,9 @@ def centres(model: Path) -> dict[str, np.ndarray]:
 
 def added_error(model: Path, scratch: Path, added: list[str]) -> dict[str, float] | None:
     """How far the frames of ``model`` lie from ``scratch``'s, the two aligned (least-squares
-    similarity) on the frames other than ``added``: the largest distance of an added frame
-    (``added``) and of another frame (``others``: how far the two models differ anyway),
-    as shares of the other frames' spread."""
+    similarity) on the frames other than ``added``: the largest and median distance of an
+    added frame (``added``, ``added_median``) and the largest of another frame (``others``:
+    how far the two models differ anyway), as shares of the other frames' spread."""
     import pycolmap
 
     a, b = centres(model), centres(scratch)
@@ -75,11 +75,15 @@ def added_error(model: Path, scratch: Path, added: list[str]) -> dict[str, float
     m = np.asarray(sim.matrix())
     spread = float(np.sqrt(((tgt - tgt.mean(0)) ** 2).sum(1).mean()))
 
-    def worst(frames: list[str]) -> float:
-        moved = [np.linalg.norm(m[:, :3] @ a[n] + m[:, 3] - b[n]) for n in frames]
-        return round(float(max(moved)) / spread, 5)
+    def apart(frames: list[str]) -> np.ndarray:
+        return np.array([np.linalg.norm(m[:, :3] @ a[n] + m[:, 3] - b[n]) for n in frames]) / spread
 
-    return {"added": worst(got), "others": worst(shared)}
+    far, others = apart(got), apart(shared)
+    return {
+        "added": round(float(far.max()), 5),
+        "added_median": round(float(np.median(far)), 5),
+        "others": round(float(others.max()), 5),
+    }
 
 
 def near_error(
@@ -119,7 +123,6 @@ def run_case(
     names: list[str],
     tmp: Path,
     common: list[str],
-    wargs: list[str],
     size: int,
     camera_mode: str = "auto",
 ) -> dict[str, Any]:
@@ -133,7 +136,7 @@ def run_case(
     ref, again, scratch, ext, plain = (
         tmp / n for n in ("ref", "again", "scratch", "ext", "no-bridge")
     )
-    sfm = ["--images", str(IMAGES), "--mapper", "global", *common, *wargs]
+    sfm = ["--images", str(IMAGES), "--mapper", "global", *common]
     sfm += ["--max-image-size", str(size), "--camera-mode", camera_mode]
     res = {}
     res["reference"] = timed(
@@ -143,10 +146,10 @@ def run_case(
     )
     shutil.copytree(ref, again)
     argv = ["--reference", str(ref), "--images", str(IMAGES), "--outputs", str(ext)]
-    res["megaloc-extend"] = timed(extend_cli.main, [*argv, *common, *wargs], ext / "summary.json")
+    res["megaloc-extend"] = timed(extend_cli.main, [*argv, *common], ext / "summary.json")
     argv[argv.index(str(ext))] = str(plain)
     res["megaloc-extend --no-bridge"] = timed(
-        extend_cli.main, [*argv, *common, *wargs, "--no-bridge"], plain / "summary.json"
+        extend_cli.main, [*argv, *common, "--no-bridge"], plain / "summary.json"
     )
     res["megaloc-sfm again"] = timed(
         sfm_cli.main, [*sfm, "--outputs", str(again)], again / "summary.json"
@@ -165,37 +168,60 @@ def run_case(
     return res
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def walk_parser(doc: str, max_image_size: int) -> argparse.ArgumentParser:
+    """The options of the Lund walk benchmarks (this one and extend_walk.py)."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     p.add_argument("--weights", default=None)
     p.add_argument("--fill-rule", action="store_true", help="use the fill-rule test weights")
-    p.add_argument("--added", type=int, default=5, help="frames held out, then added")
     p.add_argument("--num", type=int, default=5)
     p.add_argument("--sequential", type=int, default=3, help="temporal neighbours, as pairs too")
-    p.add_argument("--max-image-size", type=int, default=1024)
+    p.add_argument("--max-image-size", type=int, default=max_image_size)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--camera-mode", default="auto", help="megaloc-sfm's (extend follows it)")
     p.add_argument("--json", type=Path, default=None, help="write the figures there")
+    return p
+
+
+def walk_args(args: argparse.Namespace, tmp: Path) -> tuple[list[str], str | None]:
+    """``(the options every run takes: pairs, threads, weights; the weights)``, the
+    fill-rule checkpoint written into ``tmp`` with ``--fill-rule``. The same pairs for
+    every run (megaloc-extend takes its SIFT settings from the reference)."""
+    common = ["--num", str(args.num), "--threads", str(args.threads)]
+    common += ["--set", f"pairs.sequential={args.sequential}"]
+    weights = args.weights
+    if args.fill_rule:
+        from megaloc_sfm.testing import write_fill_rule_checkpoint
+
+        weights = str(write_fill_rule_checkpoint(tmp / "fill.safetensors"))
+    return common + (["--weights", weights] if weights else []), weights
+
+
+def write_json(args: argparse.Namespace, machine: str, figures: dict[str, Any]) -> None:
+    """``figures`` into ``args.json``, with the machine, pycolmap's version and the options."""
+    import pycolmap
+
+    meta = {
+        "machine": machine,
+        "pycolmap": pycolmap.__version__,
+        "args": {k: str(v) for k, v in vars(args).items()},
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps({**meta, **figures}, indent=2))
+
+
+def main() -> int:
+    p = walk_parser(__doc__, 1024)
+    p.add_argument("--added", type=int, default=5, help="frames held out, then added")
+    p.add_argument("--camera-mode", default="auto", help="megaloc-sfm's (extend follows it)")
     args = p.parse_args()
     import pycolmap
 
     names = sorted(q.name for q in IMAGES.glob("*.jpg"))
     cases = {"inside": names[4::5][: args.added], "end": names[-args.added :]}
-    # the same pairs for every run (extend takes its SIFT settings from the reference)
-    common = ["--num", str(args.num), "--threads", str(args.threads)]
-    common += ["--set", f"pairs.sequential={args.sequential}"]
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        weights = args.weights
-        if args.fill_rule:
-            from megaloc_sfm.testing import write_fill_rule_checkpoint
-
-            weights = str(write_fill_rule_checkpoint(tmp / "fill.safetensors"))
-        wargs = ["--weights", weights] if weights else []
+        common, weights = walk_args(args, tmp)
         results = {
-            case: run_case(
-                held, names, tmp / case, common, wargs, args.max_image_size, args.camera_mode
-            )
+            case: run_case(held, names, tmp / case, common, args.max_image_size, args.camera_mode)
             for case, held in cases.items()
         }
     machine = platform.processor() or platform.machine()
@@ -232,7 +258,6 @@ def main() -> int:
             f"megaloc-extend: {e / a:.2f}x the time of megaloc-sfm again, {e / s:.2f}x from scratch"
         )
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
         keep = ("rc", "wall", "registered", "images", "seconds", "bridged")
         keep += ("added_error", "near_error", "added_registered")
         figures = {
@@ -242,12 +267,7 @@ def main() -> int:
             }
             for case, res in results.items()
         }
-        meta = {
-            "machine": machine,
-            "pycolmap": pycolmap.__version__,
-            "args": {k: str(v) for k, v in vars(args).items()},
-        }
-        args.json.write_text(json.dumps({**meta, "cases": figures}, indent=2))
+        write_json(args, machine, {"cases": figures})
     return 0
 
 

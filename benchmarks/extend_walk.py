@@ -21,8 +21,6 @@ shares of the map's own length from its first frame to its last.
 
 from __future__ import annotations
 
-import argparse
-import json
 import platform
 import shutil
 import tempfile
@@ -30,7 +28,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from extend_speed import IMAGES, centres, timed
+from extend_speed import (
+    IMAGES,
+    added_error,
+    centres,
+    timed,
+    walk_args,
+    walk_parser,
+    write_json,
+)
 
 MODES = ("auto", "exif")
 
@@ -50,23 +56,6 @@ def walk_length(points: dict[str, np.ndarray], first: str, end: str, last: str) 
     """The distance from ``end`` to ``last`` as a share of that from ``first`` to ``end``."""
     base = float(np.linalg.norm(points[end] - points[first]))
     return round(float(np.linalg.norm(points[last] - points[end])) / base, 4)
-
-
-def errors(model: Path, scratch: Path, added: list[str]) -> dict[str, float] | None:
-    """Largest and median distance of the added frames of ``model`` from ``scratch``'s,
-    the models aligned on their other frames, as shares of those frames' spread."""
-    import pycolmap
-
-    a, b = centres(model), centres(scratch)
-    shared = [n for n in a if n in b and n not in added]
-    got = [n for n in added if n in a and n in b]
-    if len(shared) < 3 or not got:
-        return None
-    src, tgt = np.stack([a[n] for n in shared]), np.stack([b[n] for n in shared])
-    m = np.asarray(pycolmap.estimate_sim3d(src, tgt).matrix())
-    spread = float(np.sqrt(((tgt - tgt.mean(0)) ** 2).sum(1).mean()))
-    far = np.array([np.linalg.norm(m[:, :3] @ a[n] + m[:, 3] - b[n]) for n in got]) / spread
-    return {"max": round(float(far.max()), 5), "median": round(float(np.median(far)), 5)}
 
 
 def focals(model: Path) -> dict[str, float]:
@@ -117,7 +106,7 @@ def run_mode(
         "focal_ref_first": f_ref.get(names[0]),  # (None: not registered)
         "focal_ref_last": f_ref.get(names[first - 1]),
         "focal_last_added": f_ext[got[-1]] if got else None,
-        "error": errors(ext / "sfm", scratch / "sfm", added) if got else None,
+        "error": added_error(ext / "sfm", scratch / "sfm", added) if got else None,
         "extend_s": res["extend"]["wall"],
     }
     if got and names[first - 1] in f_ref and names[0] in f_ref:
@@ -131,29 +120,15 @@ def run_mode(
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--weights", default=None)
-    p.add_argument("--fill-rule", action="store_true", help="use the fill-rule test weights")
+    p = walk_parser(__doc__, 800)
     p.add_argument("--first", type=int, default=14, help="frames of the reference")
-    p.add_argument("--num", type=int, default=5)
-    p.add_argument("--sequential", type=int, default=3, help="temporal neighbours, as pairs too")
-    p.add_argument("--max-image-size", type=int, default=800)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--json", type=Path, default=None, help="write the figures there")
     args = p.parse_args()
     import pycolmap
 
     names = sorted(q.name for q in IMAGES.glob("*.jpg"))
-    common = ["--num", str(args.num), "--threads", str(args.threads)]
-    common += ["--set", f"pairs.sequential={args.sequential}"]
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        weights = args.weights
-        if args.fill_rule:
-            from megaloc_sfm.testing import write_fill_rule_checkpoint
-
-            weights = str(write_fill_rule_checkpoint(tmp / "fill.safetensors"))
-        common += ["--weights", weights] if weights else []
+        common, weights = walk_args(args, tmp)
         results = {
             m: run_mode(m, names, args.first, tmp / m, common, args.max_image_size) for m in MODES
         }
@@ -171,18 +146,12 @@ def main() -> int:
         line = f"{mode:<6}{r['registered']:>7}/{r['added']:<3}{r['by_mapper']:>8}{r['bridged']:>8}"
         line += f"{r['focal_ref_first'] or 0:>8.0f}-{r['focal_ref_last'] or 0:<7.0f}"
         line += f"{r['focal_last_added'] or 0:>12.0f}"
-        line += f"{err.get('max', 0):>9.1%}{err.get('median', 0):>8.1%}"
+        line += f"{err.get('added', 0):>9.1%}{err.get('added_median', 0):>8.1%}"
         line += "".join(f"{r.get(k, 0):>{w}.2f}" for k, w in (("length", 8), ("length_scratch", 9)))
         line += f"{r.get('length_gps', 0):>6.2f}"
         print(line)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        meta = {
-            "machine": machine,
-            "pycolmap": pycolmap.__version__,
-            "args": {k: str(v) for k, v in vars(args).items()},
-        }
-        args.json.write_text(json.dumps({**meta, "modes": results}, indent=2))
+        write_json(args, machine, {"modes": results})
     return 0
 
 
