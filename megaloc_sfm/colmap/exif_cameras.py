@@ -22,15 +22,16 @@ from itertools import groupby
 from pathlib import Path
 from typing import Any
 
+from ..io.exif import ExifReadError, read_camera_key
+
 logger = logging.getLogger(__name__)
 
 
 def exif_key(path: Path) -> tuple[Any, ...] | None:
     """What the photos that share a camera in mode ``exif`` have in common (see
     :func:`..io.exif.read_camera_key`) for the image ``path``; None when its EXIF gives no
-    focal length, or it cannot be read (pycolmap then reports it, or gives it a camera)."""
-    from ..io.exif import ExifReadError, read_camera_key
-
+    focal length, or it cannot be read or is missing (pycolmap then reports it, or gives it
+    a camera)."""
     try:
         return read_camera_key(path)
     except (ExifReadError, ValueError, SyntaxError):  # (Pillow's, for a broken header)
@@ -40,7 +41,7 @@ def exif_key(path: Path) -> tuple[Any, ...] | None:
 def largest_exif_group(image_dir: Path, names: Sequence[str]) -> int:
     """How many of the photos ``names`` (relative to ``image_dir``; missing files left out)
     come from the EXIF camera most of them come from (0: none has an EXIF focal length)."""
-    keys = Counter(exif_key(image_dir / n) for n in names if (image_dir / n).is_file())
+    keys = Counter(exif_key(image_dir / n) for n in names)
     keys.pop(None, None)
     return max(keys.values(), default=0)
 

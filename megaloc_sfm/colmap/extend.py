@@ -78,7 +78,7 @@ class _Plan:
     run: Runner
     replaced: list[Path]  # files no run recorded, that --overwrite replaces
     img_key: list[Any]  # what the descriptors stage is keyed on (:func:`.sfm.images_key`)
-    camera: CameraPlan | None  # camera modes single, per_folder, exif: the reference's, who shares
+    camera: CameraPlan | None  # modes single, per_folder, exif: who shares the reference's
     ident: str | None  # SHA-256 of the weights (None: unknown)
     known: dict[str, Any] | None  # the weights' hash note to record
 

@@ -134,8 +134,7 @@ def _key(
     from .features import camera_group, image_size
 
     if mode == "exif":
-        path = images / name
-        return exif_key(path) if path.is_file() else None
+        return exif_key(images / name)
     return (camera_group(name, mode), *(size or image_size(images / name)))
 
 
